@@ -273,7 +273,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
 def _cmd_compare_dissertation(args: argparse.Namespace) -> int:
     from readysim_mj.reference.compare import compare_dissertation
 
-    out = compare_dissertation(Path(args.out), run_dir=Path(args.run) if args.run else None)
+    out = compare_dissertation(Path(args.out), run_dir=Path(args.run) if args.run else None,
+                               results_dir=Path(args.results) if args.results else None)
     print(f"{out['reproduced']} of {out['records']} records with a number of ours; findings checked "
           f"{out['findings_checked']}, holding {out['findings_hold']}; wrote {args.out}/comparison.md")
     return 0
@@ -427,6 +428,8 @@ def build_parser() -> argparse.ArgumentParser:
     pcd = cmp_sub.add_parser("dissertation", help="side-by-side table and figures vs the dissertation's numbers")
     pcd.add_argument("-o", "--out", required=True)
     pcd.add_argument("--run", help="a pipeline run folder whose results join the comparison")
+    pcd.add_argument("--results", help="a folder of `readysim-mj validate|bench NAME --json FILE` outputs "
+                     "(ik-fluoro, chapter3, strength, so-healthy, bench so ...) whose numbers join it")
     pcd.set_defaults(func=_cmd_compare_dissertation)
     pca = cmp_sub.add_parser("abaqus", help="time series exported from an Abaqus .odb vs a run of ours")
     pca.add_argument("export", help="exported CSV (time plus channels)")

@@ -73,21 +73,24 @@ def test_compare_dissertation_writes_outputs(tmp_path):
     out = tmp_path / "out"
     for f in ("comparison.md", "comparison.csv", "comparison.json"):
         assert (out / f).is_file()
-    assert s["reproduced"] == len(s["rows"]) and s["findings_checked"] == 2
+    assert s["reproduced"] + s["parameters_held"] == len(s["rows"]) and s["findings_checked"] == 2
+    assert sum(1 for r in s["rows"] if not r["echo"]) == s["reproduced"]
     assert "speedup_vs_abaqus_so" in json.loads((out / "comparison.json").read_text())
     assert s["figures"] and all((out / p).is_file() for p in s["figures"])
     lines = (out / "comparison.csv").read_text().splitlines()
-    assert len(lines) == s["reproduced"] + 1
+    assert len(lines) == len(s["rows"]) + 1
     assert "ch3.table3_1.S1.rectus_femoris.F0" in (out / "comparison.md").read_text()
 
 
 def test_validate_reference(tmp_path):
     run, _, _ = _run(tmp_path)
-    r = validate_reference(CheckContext(None, options={"run": str(run)}))
-    assert r.metrics["records"] >= 60 and r.metrics["reproduced"] >= 25
+    r = validate_reference(CheckContext(None, options={"run": str(run), "results": str(tmp_path)}))
+    assert r.metrics["records"] >= 60
+    # a run folder alone gives run times, marker RMSE and gait contact: not enough
+    assert 5 <= r.metrics["reproduced"] < 25 and r.metrics["parameters_held"] > 80
     assert r.metrics["findings_checked"] == 2 and r.metrics["findings_hold"] == 2
     assert r.metrics["findings_not_holding"] == []
-    assert r.passed
+    assert not r.passed
 
 
 def test_missing_run_folder(tmp_path):
@@ -154,3 +157,86 @@ def test_bad_map(tmp_path):
 def test_records_have_ids_we_use():
     for rid in ("ch4.runtime.total", "ch6.runtime.ik", "ch6.finding.ik_rmse_success"):
         assert get(rid).id == rid
+
+
+def _results(tmp_path, fluoro=None, ch3=None):
+    res = tmp_path / "results"
+    res.mkdir()
+    dofs = ("FE", "VV", "IE", "AP", "SI", "ML")
+    if fluoro is not None:
+        metrics = {f"mean_{mode}_{d}_nrmse": fluoro[mode][i] for mode in fluoro
+                   for i, d in enumerate(dofs)}
+        metrics["wall_s"] = 12.0
+        (res / "fluoro.json").write_text(json.dumps({"name": "ik-fluoro", "kind": "validate",
+                                                     "metrics": metrics}))
+    if ch3 is not None:
+        (res / "ch3.json").write_text(json.dumps({"name": "chapter3", "kind": "validate",
+                                                  "metrics": ch3}))
+    (res / "bench_so.json").write_text(json.dumps({"name": "so", "kind": "bench",
+                                                   "metrics": {"deformable_median_ms": 40.0,
+                                                               "rigid_median_ms": 2.0}}))
+    (res / "notes.json").write_text(json.dumps({"something": "else"}))  # not a check doc: skipped
+    return res
+
+
+def test_results_folder_chapter5_cells_and_findings(tmp_path):
+    #            FE    VV   IE   AP   SI   ML
+    fluoro = {"free": (0.3, 1.5, 0.6, 2.0, 4.0, 1.2),
+              "rotH": (0.3, 1.8, 0.9, 0.8, 0.7, 1.1),
+              "splH": (0.4, 1.2, 0.7, 0.6, 0.5, 1.1)}
+    rs = reproduce(results_dir=_results(tmp_path, fluoro=fluoro))
+    got = {r.record_id: r for r in rs.reproduced}
+    assert got["ch5.table5_1.6DOF.VV.GAIT"].ours == pytest.approx(1.5)
+    assert got["ch5.table5_1.6DOF.VV.GAIT"].difference == pytest.approx(1.5 - 1.45)
+    assert got["ch5.table5_3.1DOFSP.AP.GAIT"].ours == pytest.approx(0.6)
+    assert "ch5.table5_1.6DOF.VV.EXT" not in got  # we have no knee-extension activity
+    assert got["ch5.finding.splines_beat_6dof_ap_si"].holds is True
+    assert got["ch5.finding.fe_accurate"].holds is True
+    assert got["ch5.finding.vv_markers_poor"].holds is True
+    assert got["ch5.finding.6dof_best_ie"].holds is True
+    assert got["ch5.finding.splines_limited_subject_specific"].holds is True
+    # the echoes of Table 3.1 are not counted as computed reproductions
+    assert len(rs.computed) == 9 + 5 + 5
+    assert all(not r.echo for r in rs.computed)
+    # bench so's deformable time per frame gives the SO speedup
+    assert rs.speedups["speedup_vs_abaqus_so"] == pytest.approx(60 * 3600 / 13 / 0.040)
+
+
+def test_results_folder_findings_can_fail(tmp_path):
+    fluoro = {"free": (0.9, 0.5, 0.95, 0.5, 0.4, 0.3),  # FE poor, VV good, splines lose, IE worst
+              "rotH": (0.3, 0.8, 0.9, 0.8, 0.7, 1.1),
+              "splH": (0.4, 1.2, 0.7, 0.6, 0.5, 1.1)}
+    ch3 = {"quad_ma_rms_change_mm": 5.0, "ham_ma_rms_change_mm": 3.0,
+           "flex_torque_increase_pct": -2.0, "ext_torque_change_pct": 0.5,
+           "tibia_ap_peak_mm": -4.0, "tibia_ap_max_mm": 1.0}
+    rs = reproduce(results_dir=_results(tmp_path, fluoro=fluoro, ch3=ch3))
+    got = {r.record_id: r for r in rs.reproduced}
+    for rid in ("ch5.finding.splines_beat_6dof_ap_si", "ch5.finding.fe_accurate",
+                "ch5.finding.vv_markers_poor", "ch5.finding.6dof_best_ie",
+                "ch3.finding.hamstring_moment_arms_change_more",
+                "ch3.finding.deformable_raises_flexion_torque",
+                "ch3.finding.posterior_tibial_translation_flexion"):
+        assert got[rid].holds is False, rid
+    assert got["ch3.finding.extension_torque_similar"].holds is True
+    assert got["ch3.tibial_ap.S1.flexion.peak"].ours == pytest.approx(-4.0)
+    assert got["ch3.deformable.S2.flexion.max_torque_change"].difference == pytest.approx(-2.0 - 17.9)
+
+
+def test_results_folder_errors(tmp_path):
+    with pytest.raises(MissingFileError):
+        reproduce(results_dir=tmp_path / "nope")
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "x.json").write_text("{not json")
+    with pytest.raises(FormatError, match="x.json"):
+        reproduce(results_dir=bad)
+
+
+def test_validate_reference_counts_computed_only(tmp_path):
+    fluoro = {m: (0.3, 1.5, 0.6, 2.0, 4.0, 1.2) for m in ("free", "rotH", "splH")}
+    res = _results(tmp_path, fluoro=fluoro)
+    r = validate_reference(CheckContext(data_dir=None, options={"results": str(res),
+                                                                "run": str(_run(tmp_path)[0])}))
+    assert r.metrics["reproduced"] >= 19
+    assert r.metrics["parameters_held"] > 80
+    assert r.metrics["speedup_vs_abaqus_so"] == pytest.approx(60 * 3600 / 13 / 0.040)

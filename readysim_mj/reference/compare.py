@@ -15,7 +15,7 @@ from readysim_mj.reference.experiments import ReproductionSet, reproduce
 from readysim_mj.reference.records import Record
 
 COLUMNS = ("record_id", "quantity", "unit", "abaqus", "ours", "difference", "holds", "wall_s",
-           "abaqus_runtime_s", "note")
+           "abaqus_runtime_s", "echo", "note")
 
 
 def _fmt(v: Any) -> str:
@@ -70,7 +70,8 @@ def _figures(rs: ReproductionSet, out: Path) -> list[Path]:
 
 def compare_dissertation(out_dir: str | Path, run_dir: str | Path | None = None,
                          records: Sequence[Record] | None = None,
-                         figures: bool = True) -> dict[str, Any]:
+                         figures: bool = True,
+                         results_dir: str | Path | None = None) -> dict[str, Any]:
     """Write ``comparison.md``, ``comparison.csv``, ``comparison.json`` (+ figures) to out_dir.
 
     Returns the JSON summary: counts, speedups (dissertation s per time point / ours),
@@ -81,12 +82,13 @@ def compare_dissertation(out_dir: str | Path, run_dir: str | Path | None = None,
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise ReadySimError(f"cannot create output folder ({e})", out) from e
-    rs = reproduce(records, run_dir)
+    rs = reproduce(records, run_dir, results_dir=results_dir)
     tab = rows(rs)
     fails = [r.record_id for r in rs.findings if r.holds is False]
     summary: dict[str, Any] = {
         "records": len(rs.reproduced) + len(rs.missing),
-        "reproduced": len(rs.reproduced),
+        "reproduced": len(rs.computed),
+        "parameters_held": len(rs.reproduced) - len(rs.computed),
         "findings_checked": len(rs.findings),
         "findings_hold": sum(1 for r in rs.findings if r.holds),
         "findings_not_holding": fails,
@@ -102,7 +104,8 @@ def compare_dissertation(out_dir: str | Path, run_dir: str | Path | None = None,
             w.writerow({k: _fmt(v) for k, v in row.items()})
     (out / "comparison.json").write_text(json.dumps(summary, indent=1, default=str))
     md = ["# readysim-mj vs the dissertation (Abaqus)", "",
-          f"{summary['reproduced']} of {summary['records']} records reproduced; findings "
+          f"{summary['reproduced']} of {summary['records']} records reproduced by our experiments "
+          f"(plus {summary['parameters_held']} model inputs held by construction); findings "
           f"checked {summary['findings_checked']}, hold {summary['findings_hold']}.", ""]
     for k in ("speedup_vs_abaqus_so", "speedup_vs_abaqus_ik"):
         if k in rs.speedups:

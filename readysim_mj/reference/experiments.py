@@ -77,6 +77,7 @@ class Reproduction:
     wall_s: float
     abaqus_runtime_s: float | None = None
     note: str = ""
+    echo: bool = False  # a model input our model holds by construction, not an output of ours
 
 
 @dataclass(frozen=True)
@@ -96,6 +97,11 @@ class ReproductionSet:
     @property
     def findings(self) -> tuple[Reproduction, ...]:
         return tuple(r for r in self.reproduced if r.holds is not None)
+
+    @property
+    def computed(self) -> tuple[Reproduction, ...]:
+        """Records with a number an experiment of ours produced (parameter echoes excluded)."""
+        return tuple(r for r in self.reproduced if not r.echo)
 
 
 def difference(abaqus: Value, ours: float | tuple[float, ...]) -> float | None:
@@ -146,7 +152,7 @@ def table3_1_parameters(recs: dict[str, Record], run: RunFolder | None = None) -
         key, f = TABLE3_1_FIELDS[fld]
         ours = round(float(m[key]) * f, 6)
         out.append(Reproduction(rid, r.quantity, r.unit, r.value, ours, difference(r.value, ours),
-                                None, wall, None, f"default model {m['name']}.{key}"))
+                                None, wall, None, f"default model {m['name']}.{key}", echo=True))
     return out
 
 
@@ -269,6 +275,160 @@ def run_experiments(recs: dict[str, Record], run: RunFolder | None) -> list[Repr
     return out
 
 
+# ---------------------------------------------------------------- check results
+
+@dataclass(frozen=True)
+class ResultsFolder:
+    """JSON documents written by ``readysim-mj validate|bench NAME --json FILE`` in one folder,
+    by check name (benchmarks as ``bench:NAME``); the newest file wins for a repeated name."""
+
+    path: Path
+    docs: dict[str, dict[str, Any]]
+
+    def metric(self, check: str, name: str) -> float | None:
+        v = self.docs.get(check, {}).get("metrics", {}).get(name)
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+            return None
+        return float(v)
+
+    def table(self, check: str, name: str) -> list[dict[str, Any]]:
+        t = self.docs.get(check, {}).get("tables", {}).get(name)
+        return list(t) if isinstance(t, list) else []
+
+    def source(self, check: str) -> str:
+        return f"validate {check} ({self.docs[check].get('_file', '?')})"
+
+
+def read_results_folder(path: str | Path) -> ResultsFolder:
+    """Every ``*.json`` check document in ``path`` (files that are not check documents are
+    skipped; a check document that cannot be parsed is an error naming the file)."""
+    p = Path(path)
+    if not p.is_dir():
+        raise MissingFileError("results folder not found (expected a folder of "
+                               "`readysim-mj validate NAME --json FILE` outputs)", p)
+    docs: dict[str, dict[str, Any]] = {}
+    for f in sorted(p.glob("*.json"), key=lambda q: q.stat().st_mtime):
+        try:
+            doc = json.loads(f.read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise FormatError(f"unreadable check result ({e}); expected the JSON written by "
+                              "`readysim-mj validate NAME --json FILE`", f) from e
+        if not (isinstance(doc, dict) and isinstance(doc.get("name"), str)
+                and isinstance(doc.get("metrics"), dict)):
+            continue
+        doc["_file"] = f.name
+        docs[doc["name"] if doc.get("kind", "validate") == "validate" else f"bench:{doc['name']}"] = doc
+    return ResultsFolder(p, docs)
+
+
+ResultExperiment = Callable[[dict[str, Record], ResultsFolder], list[Reproduction]]
+
+# dissertation knee model (ch5) -> our IK knee mode in `validate ik-fluoro`
+CH5_MODES: dict[str, str] = {"6DOF": "free", "3DOF": "rotH", "1DOFSP": "splH"}
+
+
+def _rep(r: Record, ours: float | tuple[float, ...], holds: bool | None, note: str,
+         wall: float = 0.0) -> Reproduction:
+    return Reproduction(r.id, r.quantity, r.unit, r.value, ours,
+                        None if r.kind == "finding" else difference(r.value, ours),
+                        holds, wall, None, note)
+
+
+def ch5_knee_kinematics(recs: dict[str, Record], res: ResultsFolder) -> list[Reproduction]:
+    """Chapter 5 from ``validate ik-fluoro`` (DM, gait og3-og6 vs fluoroscopy).
+
+    Our subject DM is new to the Table 5.2 splines (as the dissertation's test cohort) and the
+    only activity is gait: Table 5.1 GAIT cells (training cohort) and Table 5.3 GAIT cells
+    (test cohort) get our mean normalised RMSE over the four trials; 6DOF = free markers,
+    3DOF = rotations from markers + translations by the Table 5.2 polynomials, 1DOFSP =
+    flexion from markers + all secondary DOFs by the Table 5.2 polynomials.
+    """
+    if "ik-fluoro" not in res.docs:
+        return []
+    wall = res.metric("ik-fluoro", "wall_s") or 0.0
+    src = res.source("ik-fluoro")
+
+    def nr(model: str, dof: str) -> float | None:
+        return res.metric("ik-fluoro", f"mean_{CH5_MODES[model]}_{dof}_nrmse")
+
+    out: list[Reproduction] = []
+    for rid, r in recs.items():
+        parts = rid.split(".")
+        if len(parts) == 5 and parts[:2] in (["ch5", "table5_1"], ["ch5", "table5_3"]) \
+                and parts[4] == "GAIT" and parts[2] in CH5_MODES:
+            v = nr(parts[2], parts[3])
+            if v is not None:
+                out.append(_rep(r, v, None, f"DM gait og3-og6, mode {CH5_MODES[parts[2]]}; {src}", wall))
+    markers = ("6DOF", "3DOF", "1DOFSP")
+    vals = {(m, d): nr(m, d) for m in markers for d in ("FE", "VV", "IE", "AP", "SI", "ML")}
+    if any(v is None for v in vals.values()):
+        return out
+    v = {k: float(x) for k, x in vals.items() if x is not None}
+    finds = {
+        "ch5.finding.splines_beat_6dof_ap_si": (
+            (v["6DOF", "AP"], v["6DOF", "SI"], v["1DOFSP", "AP"], v["1DOFSP", "SI"]),
+            v["1DOFSP", "AP"] < v["6DOF", "AP"] and v["1DOFSP", "SI"] < v["6DOF", "SI"]),
+        "ch5.finding.fe_accurate": (
+            max(v[m, "FE"] for m in markers), max(v[m, "FE"] for m in markers) <= 0.82),
+        "ch5.finding.vv_markers_poor": (
+            (v["3DOF", "VV"], v["6DOF", "VV"]), min(v["3DOF", "VV"], v["6DOF", "VV"]) > 1.0),
+        "ch5.finding.6dof_best_ie": (
+            tuple(v[m, "IE"] for m in markers), v["6DOF", "IE"] <= min(v[m, "IE"] for m in markers)),
+        "ch5.finding.splines_limited_subject_specific": (
+            (v["1DOFSP", "VV"], v["1DOFSP", "ML"]),
+            min(v["1DOFSP", "VV"], v["1DOFSP", "ML"])
+            > max(v["1DOFSP", "IE"], v["1DOFSP", "AP"], v["1DOFSP", "SI"])),
+    }
+    for rid, (ours, holds) in finds.items():
+        if rid in recs:
+            out.append(_rep(recs[rid], ours, bool(holds), f"DM gait, normalised RMSE; {src}", wall))
+    return out
+
+
+def ch3_isometric(recs: dict[str, Record], res: ResultsFolder) -> list[Reproduction]:
+    """Chapter 3 deformable vs prescribed knee from ``validate chapter3`` (lenhart2015 as the
+    healthy knee, held against both of the dissertation's models S1 and S2)."""
+    if "chapter3" not in res.docs:
+        return []
+    m = {k: res.metric("chapter3", k) for k in (
+        "quad_ma_rms_change_mm", "ham_ma_rms_change_mm", "flex_torque_increase_pct",
+        "ext_torque_change_pct", "tibia_ap_peak_mm", "tibia_ap_max_mm", "wall_s")}
+    wall = m["wall_s"] or 0.0
+    note = f"lenhart2015 knee; {res.source('chapter3')}"
+    out: list[Reproduction] = []
+    simple = {
+        "ch3.isometric.quadriceps.mean_rms_moment_arm_change": "quad_ma_rms_change_mm",
+        "ch3.isometric.hamstrings.mean_rms_moment_arm_change": "ham_ma_rms_change_mm",
+        "ch3.deformable.S1.flexion.max_torque_change": "flex_torque_increase_pct",
+        "ch3.deformable.S2.flexion.max_torque_change": "flex_torque_increase_pct",
+        "ch3.tibial_ap.S1.flexion.peak": "tibia_ap_peak_mm",
+        "ch3.tibial_ap.S2.flexion.peak": "tibia_ap_peak_mm",
+    }
+    for rid, key in simple.items():
+        if rid in recs and m[key] is not None:
+            out.append(_rep(recs[rid], float(m[key]), None, note, wall))
+    q, h, fl, ex = (m["quad_ma_rms_change_mm"], m["ham_ma_rms_change_mm"],
+                    m["flex_torque_increase_pct"], m["ext_torque_change_pct"])
+    f = recs.get("ch3.finding.hamstring_moment_arms_change_more")
+    if f is not None and q is not None and h is not None:
+        out.append(_rep(f, (h, q), h > q, note, wall))
+    f = recs.get("ch3.finding.deformable_raises_flexion_torque")
+    if f is not None and fl is not None and ex is not None:
+        out.append(_rep(f, fl, fl > 0 and abs(ex) <= 1.0, note + "; holds: flexion up, "
+                        "extension within 1 %", wall))
+    f = recs.get("ch3.finding.extension_torque_similar")
+    if f is not None and ex is not None:
+        out.append(_rep(f, ex, abs(ex) <= 1.0, note + "; holds: |change| <= 1 %", wall))
+    f = recs.get("ch3.finding.posterior_tibial_translation_flexion")
+    worst = m["tibia_ap_max_mm"] if m["tibia_ap_max_mm"] is not None else m["tibia_ap_peak_mm"]
+    if f is not None and worst is not None:
+        out.append(_rep(f, worst, worst < 0.0, note + "; ours: the most anterior tibial "
+                        "translation over angles in isometric flexion (holds when < 0)", wall))
+    return out
+
+
+RESULT_EXPERIMENTS: tuple[ResultExperiment, ...] = (ch5_knee_kinematics, ch3_isometric)
+
 EXPERIMENTS: tuple[Experiment, ...] = (table3_1_parameters, run_experiments)
 
 
@@ -297,25 +457,54 @@ def _reason(r: Record) -> str:
 
 
 def reproduce(records: Sequence[Record] | None = None, run_dir: str | Path | None = None,
-              experiments: Sequence[Experiment] = EXPERIMENTS) -> ReproductionSet:
-    """Run every experiment against the records; list the rest with why they are not covered."""
+              experiments: Sequence[Experiment] = EXPERIMENTS,
+              results_dir: str | Path | None = None,
+              result_experiments: Sequence[ResultExperiment] = RESULT_EXPERIMENTS) -> ReproductionSet:
+    """Run every experiment against the records; list the rest with why they are not covered.
+
+    run_dir: a pipeline run folder; results_dir: a folder of check JSON documents
+    (``validate ik-fluoro``, ``chapter3``, ``strength``, ``so-healthy``, ``bench so`` ...).
+    An experiment output wins over a parameter echo of the same record.
+    """
     recs = {r.id: r for r in (records if records is not None else load_records())}
     run = read_run_folder(run_dir) if run_dir is not None else None
+    res = read_results_folder(results_dir) if results_dir is not None else None
     got: dict[str, Reproduction] = {}
+    if res is not None:
+        for rexp in result_experiments:
+            for rep in rexp(recs, res):
+                got.setdefault(rep.record_id, rep)
     for exp in experiments:
         for rep in exp(recs, run):
             got.setdefault(rep.record_id, rep)
     missing = tuple(NotReproduced(r.id, r.quantity, _reason(r)) for r in recs.values()
                     if r.id not in got)
     speed: dict[str, float] = {}
+    speed_src: dict[str, str] = {}
+    if res is not None:
+        for key, (rid, npts), check, metric, to_s in (
+                ("speedup_vs_abaqus_so", SO_RUNTIME, "bench:so", "deformable_median_ms", 1e-3),
+                ("speedup_vs_abaqus_so", SO_RUNTIME, "bench:so", "rigid_median_ms", 1e-3),
+                ("speedup_vs_abaqus_ik", IK_RUNTIME, "bench:ik", "ours_fps", None)):
+            v = res.metric(check, metric)
+            r = recs.get(rid)
+            if key in speed or v is None or v <= 0 or r is None or r.value is None:
+                continue
+            ours_s = v * to_s if to_s is not None else 1.0 / v
+            speed[key] = float(sum(r.values) * 3600.0 / npts / ours_s)
+            speed_src[key] = f"{check} {metric}"
     if run is not None:
         for key, (rid, npts), stage in (("speedup_vs_abaqus_so", SO_RUNTIME, "so"),
                                         ("speedup_vs_abaqus_ik", IK_RUNTIME, "ik")):
             ours = per_frame_seconds(run, stage)
             r = recs.get(rid)
-            if ours and r is not None and r.value is not None:
+            if ours and key not in speed and r is not None and r.value is not None:
                 speed[key] = float(sum(r.values) * 3600.0 / npts / ours)
+                speed_src[key] = f"run folder {stage} s/frame"
     sources = {"model": "readysim_mj.mjcf.default_model.load_default()"}
     if run is not None:
         sources["run"] = str(run.path)
+    if res is not None:
+        sources.update({f"check:{k}": res.source(k) for k in sorted(res.docs)})
+    sources.update({f"speed:{k}": v for k, v in speed_src.items()})
     return ReproductionSet(tuple(got.values()), missing, speed, sources)
