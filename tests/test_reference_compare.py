@@ -164,8 +164,8 @@ def _results(tmp_path, fluoro=None, ch3=None):
     res.mkdir()
     dofs = ("FE", "VV", "IE", "AP", "SI", "ML")
     if fluoro is not None:
-        metrics = {f"mean_{mode}_{d}_nrmse": fluoro[mode][i] for mode in fluoro
-                   for i, d in enumerate(dofs)}
+        metrics = {f"mean_{mode}_{d}_nrmse{'_centred' if d in ('AP', 'SI', 'ML') else ''}":
+                   fluoro[mode][i] for mode in fluoro for i, d in enumerate(dofs)}
         metrics["wall_s"] = 12.0
         (res / "fluoro.json").write_text(json.dumps({"name": "ik-fluoro", "kind": "validate",
                                                      "metrics": metrics}))

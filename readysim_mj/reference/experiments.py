@@ -341,7 +341,8 @@ def ch5_knee_kinematics(recs: dict[str, Record], res: ResultsFolder) -> list[Rep
     only activity is gait: Table 5.1 GAIT cells (training cohort) and Table 5.3 GAIT cells
     (test cohort) get our mean normalised RMSE over the four trials; 6DOF = free markers,
     3DOF = rotations from markers + translations by the Table 5.2 polynomials, 1DOFSP =
-    flexion from markers + all secondary DOFs by the Table 5.2 polynomials.
+    flexion from markers + all secondary DOFs by the Table 5.2 polynomials. Translations are
+    compared with each mode's mean offset removed (implant and model knee origins differ).
     """
     if "ik-fluoro" not in res.docs:
         return []
@@ -349,7 +350,10 @@ def ch5_knee_kinematics(recs: dict[str, Record], res: ResultsFolder) -> list[Rep
     src = res.source("ik-fluoro")
 
     def nr(model: str, dof: str) -> float | None:
-        return res.metric("ik-fluoro", f"mean_{CH5_MODES[model]}_{dof}_nrmse")
+        # translations: the implant's and the model's knee origins differ, so each mode's
+        # mean offset is removed (the check's nrmse_centred); rotations as measured
+        suffix = "_centred" if dof in ("AP", "SI", "ML") else ""
+        return res.metric("ik-fluoro", f"mean_{CH5_MODES[model]}_{dof}_nrmse{suffix}")
 
     out: list[Reproduction] = []
     for rid, r in recs.items():
@@ -358,7 +362,9 @@ def ch5_knee_kinematics(recs: dict[str, Record], res: ResultsFolder) -> list[Rep
                 and parts[4] == "GAIT" and parts[2] in CH5_MODES:
             v = nr(parts[2], parts[3])
             if v is not None:
-                out.append(_rep(r, v, None, f"DM gait og3-og6, mode {CH5_MODES[parts[2]]}; {src}", wall))
+                out.append(_rep(r, v, None, f"DM gait og3-og6, mode {CH5_MODES[parts[2]]}"
+                                + (", mean offset removed" if parts[3] in ("AP", "SI", "ML") else "")
+                                + f"; {src}", wall))
     markers = ("6DOF", "3DOF", "1DOFSP")
     vals = {(m, d): nr(m, d) for m in markers for d in ("FE", "VV", "IE", "AP", "SI", "ML")}
     if any(v is None for v in vals.values()):
