@@ -282,7 +282,8 @@ def validate_so_opensim(ctx: CheckContext) -> CheckResult:
 
 @register("bench", "so")
 def bench_so(ctx: CheckContext) -> CheckResult:
-    """Per-frame time of our rigid SO vs OpenSim 4.6's StaticOptimization on gait10dof18musc."""
+    """Per-frame time of our rigid SO vs OpenSim 4.6's StaticOptimization on gait10dof18musc,
+    and of the deformable SO on DM og3 stance frames (serial and a 2-worker pool)."""
     with tempfile.TemporaryDirectory(prefix="so_bench_") as td:
         work = Path(td)
         run = _pipeline(ctx, work)
@@ -294,10 +295,219 @@ def bench_so(ctx: CheckContext) -> CheckResult:
     ms = 1e3 * so.frame_time_s
     os_ms = 1e3 * osr["wall_s"] / max(n, 1)
     med = float(np.median(ms))
+    metrics: dict[str, Any] = {
+        "frames": n, "rigid_median_ms": med, "rigid_p95_ms": float(np.percentile(ms, 95)),
+        "opensim_ms_per_frame": os_ms, "ratio_rigid_vs_opensim": os_ms / med}
+    notes = ["ours: per-frame muscle geometry + Hill forces + QP (DAQP), one process, after ID; "
+             "OpenSim: AnalyzeTool.run wall time / frames (includes its model set-up and "
+             "spline fitting)"]
+    if not ctx.options.get("skip_deformable"):
+        d = _deformable_bench(ctx)
+        dmed = float(np.median(d["ms"]))
+        metrics.update({
+            "deformable_frames": d["frames"], "deformable_median_ms": dmed,
+            "deformable_p95_ms": float(np.percentile(d["ms"], 95)),
+            "deformable_cpu_median_ms": float(np.median(d["cpu_ms"])),
+            "deformable_converged_fraction": d["converged"],
+            "ratio_deformable_vs_opensim": os_ms / dmed,
+            "pool_speedup_2_workers": d["serial_wall"] / d["pool_wall"],
+            "pool_identical_to_serial": bool(d["same"]),
+            "deformable_serial_wall_s": d["serial_wall"], "deformable_pool_wall_s": d["pool_wall"],
+        })
+        notes.append("deformable: DM og3 right-stance frames (120 Hz, consecutive), per-frame wall "
+                     "and CPU time of solve_frame_deformable; pool speedup = serial / 2-process "
+                     "wall over the same frames in 2 chunks (includes each worker loading the "
+                     "package); ratio vs OpenSim compares with OpenSim's rigid SO per frame on "
+                     "gait10dof18musc")
+    return CheckResult(metrics=metrics, notes=notes)
+
+
+# ------------------------------------------------------------------------- deformable mode
+
+LENHART_DIR = "lenhart2015"
+LENHART_TRIAL = "motion_analysis/overground_17"
+DM_DIR = "grand_challenge_DM"
+DM_TRIAL = "motion_analysis/DM_ngait_og3"
+STANCE_THRESHOLD_N = 20.0
+
+
+def _converted(ctx: CheckContext, folder: str, model: str) -> Any:
+    """The converted package (--option package=DIR, else converted once under work_dir)."""
+    from readysim_mj.mjcf.build import ConvertOptions, convert_osim
+    from readysim_mj.mjcf.package import load_package
+
+    given = ctx.options.get(f"package_{model}") or ctx.options.get("package")
+    if given:
+        return load_package(given)
+    src = ctx.require_data() / folder / f"{model}.osim"
+    if not src.is_file():
+        raise DataMissingError(f"the deformable SO check needs {src}")
+    out = Path(ctx.options.get("work_dir", Path(tempfile.gettempdir()) / "readysim_so_checks")) / model
+    if (out / "readysim.json").is_file():
+        return load_package(out)
+    return convert_osim(src, out, ConvertOptions(cache_dir=ctx.cache_dir, visual_meshes=False))
+
+
+def _stance_inputs(pkg: Any, trc: Path, xml: Path, side_body: str, n_frames: int | None,
+                   step: int, pad_s: float = 0.06) -> dict[str, Any]:
+    """IK (run_ik, padded around the stance) -> 6 Hz kinematics of the first stance of
+    ``side_body`` (vertical ground force > 20 N), every ``step``-th frame (or ``n_frames``
+    spread over the stance) -> loads -> inverse dynamics."""
+    from readysim_mj.ik.solve import run_ik
+    from readysim_mj.io.table import Table
+    from readysim_mj.io.trc import read_trc
+    from readysim_mj.so import inverse_dynamics, prepare_kinematics, read_loads
+
+    for p in (trc, xml):
+        if not p.is_file():
+            raise DataMissingError(f"the deformable SO check needs {p}")
+    trial = read_trc(trc)
+    bodies = [pkg.model.body(i).name for i in range(pkg.model.nbody)]
+    t_all = np.asarray(trial.time, float)
+    ld = read_loads(xml, t_all, bodies, threshold_n=STANCE_THRESHOLD_N)
+    ks = [k for k, b in enumerate(ld.bodies) if b == side_body]
+    fy = sum(ld.force[:, k, 1] for k in ks) if ks else np.zeros_like(t_all)
+    on = np.flatnonzero(fy > STANCE_THRESHOLD_N)
+    if on.size == 0:
+        raise DataMissingError(f"no stance of {side_body} in {xml}")
+    brk = np.flatnonzero(np.diff(on) > 1)
+    seg = on[: brk[0] + 1] if brk.size else on
+    t0, t1 = float(t_all[seg[0]]), float(t_all[seg[-1]])
+    ik = run_ik(pkg, trial, time_range=(t0 - pad_s, t1 + pad_s))
+    tab = Table(columns=["time", *ik.coordinates], data=np.column_stack([ik.time, ik.q]),
+                header={"name": "IK"}, in_degrees=False)
+    if n_frames is not None:
+        nst = int(np.sum((ik.time >= t0) & (ik.time <= t1)))
+        step = max(1, nst // max(n_frames, 1))
+    kin = prepare_kinematics(tab, pkg.meta, cutoff_hz=CUTOFF_HZ, time_range=(t0, t1), step=step)
+    if n_frames is not None and kin.n > n_frames:
+        from dataclasses import replace
+
+        kin = replace(kin, time=kin.time[:n_frames], q=kin.q[:n_frames],
+                      qdot=kin.qdot[:n_frames], qddot=kin.qddot[:n_frames])
+    loads = read_loads(xml, kin.time, bodies, threshold_n=STANCE_THRESHOLD_N)
+    idr = inverse_dynamics(pkg, kin, loads)
+    return {"kin": kin, "loads": loads, "id": idr, "stance": (t0, t1),
+            "ik_rms_max_mm": float(1e3 * np.nanmax(ik.rms))}
+
+
+def _group_peak(so: Any, prefix: str) -> float | None:
+    cols = [j for j, n in enumerate(so.ligament_names) if n.upper().startswith(prefix)]
+    if not cols:
+        return None
+    tot = np.nansum(so.ligament_force[:, cols], axis=1)
+    return float(np.nanmax(tot)) if np.any(np.isfinite(tot)) else None
+
+
+@register("validate", "so-healthy",
+          "deformable SO on lenhart2015 overground_17 stance: TF peak 2-4.5 BW, converged >= 98%")
+def validate_so_healthy(ctx: CheckContext) -> CheckResult:
+    """Deformable-knee static optimization over the right stance of lenhart2015 overground_17:
+    IK (run_ik), 6 Hz kinematics, inverse dynamics with the force plates, deformable SO."""
+    from readysim_mj.so import SOSettings, static_optimization
+
+    t_start = time.perf_counter()
+    pkg = _converted(ctx, LENHART_DIR, "lenhart2015")
+    root = ctx.require_data() / LENHART_DIR
+    step = int(ctx.options.get("step", 4))  # 200 Hz markers -> 50 Hz
+    inp = _stance_inputs(pkg, root / f"{LENHART_TRIAL}.trc", root / f"{LENHART_TRIAL}_ext_loads.xml",
+                         "calcn_r", 4 if ctx.quick else None, step)
+    settings = SOSettings(mode="deformable", executor=str(ctx.options.get("executor", "serial")),
+                          workers=int(ctx.options["workers"]) if "workers" in ctx.options else None)
+    t_so = time.perf_counter()
+    so = static_optimization(pkg, inp["kin"], inp["id"], settings)
+    so_wall = time.perf_counter() - t_so
+    if "out_dir" in ctx.options:
+        from readysim_mj.so import write_so_result
+
+        write_so_result(so, ctx.options["out_dir"], "so_healthy")
+    bw = so.body_weight_n
+    prim = [j for j, c in enumerate(so.coordinates) if c not in so.secondary_names]
+    def peak(a: np.ndarray, rows: np.ndarray | None = None) -> float:
+        v = a if rows is None else a[rows]
+        return float(np.nanmax(v)) if np.any(np.isfinite(v)) else float("nan")
+
+    ok = so.converged
+    tf_bw = peak(so.tf_total_bw, ok)  # converged frames only: an unconverged frame is no result
+    metrics: dict[str, Any] = {
+        "frames": int(so.time.shape[0]),
+        "stance_s": list(inp["stance"]),
+        "body_weight_n": bw,
+        "converged_fraction": float(np.mean(so.converged)),
+        "tf_peak_bw": tf_bw,
+        "tf_peak_bw_upper": tf_bw,
+        "tf_peak_n": peak(so.tf_total_n, ok),
+        "tf_medial_peak_bw": peak(so.tf_medial_bw, ok),
+        "tf_lateral_peak_bw": peak(so.tf_lateral_bw, ok),
+        "pf_peak_bw": peak(so.pf_total_bw, ok),
+        "pf_peak_n": peak(so.pf_total_n, ok),
+        "tf_peak_bw_all_frames": peak(so.tf_total_bw),
+        "tf_median_bw_all_frames": float(np.nanmedian(so.tf_total_bw)),
+        "pf_peak_bw_all_frames": peak(so.pf_total_bw),
+        "secondary_residual_median": float(np.nanmedian(np.nanmax(np.abs(so.secondary_residual), axis=1))),
+        "acl_peak_n": _group_peak(so, "ACL"), "pcl_peak_n": _group_peak(so, "PCL"),
+        "mcl_peak_n": _group_peak(so, "MCL"), "lcl_peak_n": _group_peak(so, "LCL"),
+        "ligament_total_peak_n": float(np.nanmax(np.nansum(so.ligament_force, axis=1))),
+        "secondary_residual_max": float(np.nanmax(np.abs(so.secondary_residual))),
+        "primary_residual_max": float(np.nanmax(np.abs(so.torque_residual[:, prim]))),
+        "reserve_max": float(np.nanmax(np.abs(so.reserve_force))),
+        "iterations_median": float(np.median(so.iterations)),
+        "frame_ms_median": float(np.median(so.frame_time_s) * 1e3),
+        "cpu_ms_median": float(np.nanmedian(so.cpu_time_s) * 1e3),
+        "so_wall_s": so_wall,
+        "ik_rms_max_mm": inp["ik_rms_max_mm"],
+        "total_wall_s": time.perf_counter() - t_start,
+    }
+    rows = [{"time": float(so.time[i]), "converged": bool(so.converged[i]),
+             "tf_bw": float(so.tf_total_bw[i]), "tf_medial_bw": float(so.tf_medial_bw[i]),
+             "tf_lateral_bw": float(so.tf_lateral_bw[i]), "pf_bw": float(so.pf_total_bw[i]),
+             "iterations": int(so.iterations[i]), "status": so.status[i][:120]}
+            for i in range(so.time.shape[0])]
+    ligs = [{"ligament": n, "peak_n": float(np.nanmax(so.ligament_force[:, j]))}
+            for j, n in enumerate(so.ligament_names) if np.any(np.isfinite(so.ligament_force[:, j]))]
+    ligs.sort(key=lambda r: -r["peak_n"])
     return CheckResult(
-        metrics={"frames": n, "rigid_median_ms": med, "rigid_p95_ms": float(np.percentile(ms, 95)),
-                 "opensim_ms_per_frame": os_ms, "ratio_rigid_vs_opensim": os_ms / med},
-        notes=["ours: per-frame muscle geometry + Hill forces + QP (DAQP), one process, after ID; "
-               "OpenSim: AnalyzeTool.run wall time / frames (includes its model set-up and "
-               "spline fitting)"],
+        metrics=metrics,
+        thresholds={"tf_peak_bw": (">=", 2.0), "tf_peak_bw_upper": ("<=", 4.5),
+                    "converged_fraction": (">=", 0.98)},
+        notes=[f"right stance {inp['stance'][0]:.3f}-{inp['stance'][1]:.3f} s (calcn_r vertical "
+               f"force > {STANCE_THRESHOLD_N:g} N), every {step}th 200 Hz frame"
+               + (" (quick: 4 frames)" if ctx.quick else ""),
+               "secondary equilibrium tolerances (SOSettings.eq_tol_force / eq_tol_torque) and "
+               "primary residual_tol decide 'converged'; unconverged frames report their best "
+               "iterate, flagged; tf/pf peaks are over converged frames (NaN when none), "
+               "*_all_frames include the unconverged ones"],
+        tables={"frames": rows, "ligament_peaks": ligs[:20]},
     )
+
+
+def _deformable_bench(ctx: CheckContext) -> dict[str, Any]:
+    """Deformable SO on a few right-stance frames of DM og3: serial per-frame times, and a
+    2-worker process pool against serial on the same frames and chunking."""
+    from dataclasses import replace
+
+    from readysim_mj.so import SOSettings
+    from readysim_mj.so.deformable import deformable_frames
+
+    pkg = _converted(ctx, DM_DIR, "DM")
+    root = ctx.require_data() / DM_DIR
+    n = 4 if ctx.quick else 8
+    inp = _stance_inputs(pkg, root / f"{DM_TRIAL}_new.trc", root / f"{DM_TRIAL}_external_loads.xml",
+                         "calcn_r", n, 1)
+    kin, idr = inp["kin"], inp["id"]
+    st = SOSettings(mode="deformable")
+    chunk = max(1, (kin.n + 1) // 2)
+    t0 = time.perf_counter()
+    run_s, _ = deformable_frames(pkg, kin, idr, None, st, chunk=chunk)
+    serial_wall = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    run_p, _ = deformable_frames(pkg, kin, idr, None, replace(st, executor="process", workers=2),
+                                 chunk=chunk)
+    pool_wall = time.perf_counter() - t0
+    ms = 1e3 * run_s.stack("solve_s").astype(float)
+    cpu = 1e3 * run_s.stack("cpu_s").astype(float)
+    same = all(np.array_equal(run_s.stack(k), run_p.stack(k), equal_nan=True)
+               for k in ("activation", "secondary", "tf_total_n"))
+    return {"frames": kin.n, "ms": ms, "cpu_ms": cpu, "serial_wall": serial_wall,
+            "pool_wall": pool_wall, "same": same,
+            "converged": float(np.mean(run_s.stack("converged").astype(bool)))}

@@ -1,4 +1,5 @@
-"""Per-frame static optimization, rigid mode (all coordinates prescribed).
+"""Per-frame static optimization: rigid mode (all coordinates prescribed) here; deformable mode
+(the knee's secondary coordinates solved with the activations) in ``readysim_mj.so.deformable``.
 
 Unknowns per frame: muscle activations a (M,) in [0, 1] and reserve controls x (R,) in their
 control range. Muscle i pulls with tension F_i = a_i F1_i + P_i along its path, with
@@ -49,6 +50,7 @@ __all__ = [
     "so_model",
     "frame_matrices",
     "solve_frame",
+    "solve_qp",
     "static_optimization",
     "write_so_result",
 ]
@@ -145,7 +147,18 @@ def read_reserve_actuators(path: str | Path) -> tuple[Reserve, ...]:
 class SOSettings:
     """cost: 'activation' or 'stress'; exponent p >= 1; include_passive: add the passive fibre
     force (OpenSim's SO does not); specific_tension sigma (Pa) for the stress cost; solver:
-    'auto' (QP when p = 2), 'qp' or 'slsqp'; tol: the equality tolerance (N or N m)."""
+    'auto' (QP when p = 2), 'qp' or 'slsqp'; tol: the equality tolerance (N or N m).
+
+    mode: 'rigid' (every coordinate prescribed by the kinematics) or 'deformable' (the knee's
+    secondary coordinates solved in equilibrium with the activations, see
+    ``readysim_mj.so.deformable``). Deformable only: max_outer linearisations per frame;
+    converged when activations change by < tol_activation and the secondary coordinates by
+    < tol_secondary (m; rad x 0.05 m) between two, the secondary equilibrium meets
+    eq_tol_force (N) / eq_tol_torque (N m) and the primary residual is <= residual_tol
+    (N m or N); executor/workers: how the frames run (``readysim_mj.parallel.run_frames``:
+    'serial', 'process', 'dask', 'dask://HOST:PORT'); cold_start: where a frame without a
+    predecessor starts its secondary coordinates: 'default' (the package's neutral values, clear
+    of the marker fit's penetrations) or 'kinematics' (the given q)."""
 
     cost: str = "activation"
     exponent: float = 2.0
@@ -154,6 +167,16 @@ class SOSettings:
     solver: str = "auto"
     tol: float = 1e-6
     max_iter: int = 200
+    mode: str = "rigid"
+    max_outer: int = 60
+    tol_activation: float = 1e-3
+    tol_secondary: float = 1e-5
+    residual_tol: float = 1.0
+    eq_tol_force: float = 0.1
+    eq_tol_torque: float = 0.01
+    executor: str = "serial"
+    workers: int | None = None
+    cold_start: str = "kinematics"
 
 
 @dataclass(frozen=True, eq=False)
@@ -193,7 +216,14 @@ class FrameSolution:
 @dataclass(frozen=True, eq=False)
 class SOResult:
     """Per-frame results (n frames): activation/muscle_force (n, M), reserve_control/
-    reserve_force (n, R), torque_residual (n, nc), cost/converged/frame_time_s (n,)."""
+    reserve_force (n, R), torque_residual (n, nc), cost/converged/frame_time_s (n,).
+
+    Knee outputs (deformable mode; rigid mode leaves them NaN): secondary (n, ns) coordinates
+    (m, rad; rigid: the kinematics' values), secondary_residual (n, ns) their equilibrium
+    residual (N, N m), ligament_force (n, L) N, tf_total_n / tf_medial_n / tf_lateral_n /
+    pf_total_n (n,) N, tf_cop / pf_cop (n, 3) m in the tibia / patella frame, iterations (n,)
+    linearisations, cpu_time_s (n,), status (n,) per-frame reason; body_weight_n (N, NaN when
+    unknown) gives the same loads in body weights (``tf_total_bw`` ...)."""
 
     time: np.ndarray
     muscle_names: tuple[str, ...]
@@ -209,11 +239,61 @@ class SOResult:
     frame_time_s: np.ndarray
     settings: SOSettings = field(default_factory=SOSettings)
     residual_names: tuple[str, ...] = ()
+    mode: str = "rigid"
+    secondary_names: tuple[str, ...] = ()
+    secondary: np.ndarray | None = None
+    secondary_residual: np.ndarray | None = None
+    ligament_names: tuple[str, ...] = ()
+    ligament_force: np.ndarray | None = None
+    tf_total_n: np.ndarray | None = None
+    tf_medial_n: np.ndarray | None = None
+    tf_lateral_n: np.ndarray | None = None
+    tf_cop: np.ndarray | None = None
+    pf_total_n: np.ndarray | None = None
+    pf_cop: np.ndarray | None = None
+    iterations: np.ndarray | None = None
+    cpu_time_s: np.ndarray | None = None
+    status: tuple[str, ...] = ()
+    body_weight_n: float = float("nan")
+
+    def __post_init__(self) -> None:
+        n = int(np.shape(self.time)[0])
+        nan = {"secondary": (n, len(self.secondary_names)),
+               "secondary_residual": (n, len(self.secondary_names)),
+               "ligament_force": (n, len(self.ligament_names)), "tf_total_n": (n,),
+               "tf_medial_n": (n,), "tf_lateral_n": (n,), "tf_cop": (n, 3), "pf_total_n": (n,),
+               "pf_cop": (n, 3), "cpu_time_s": (n,)}
+        for k, shape in nan.items():
+            if getattr(self, k) is None:
+                object.__setattr__(self, k, np.full(shape, np.nan))
+        if self.iterations is None:
+            object.__setattr__(self, "iterations", np.zeros(n, np.int64))
+
+    def _bw(self, a: np.ndarray) -> np.ndarray:
+        w = self.body_weight_n
+        return a / w if np.isfinite(w) and w > 0 else np.full_like(a, np.nan)
+
+    @property
+    def tf_total_bw(self) -> np.ndarray:
+        return self._bw(self.tf_total_n)
+
+    @property
+    def tf_medial_bw(self) -> np.ndarray:
+        return self._bw(self.tf_medial_n)
+
+    @property
+    def tf_lateral_bw(self) -> np.ndarray:
+        return self._bw(self.tf_lateral_n)
+
+    @property
+    def pf_total_bw(self) -> np.ndarray:
+        return self._bw(self.pf_total_n)
 
     def summary(self) -> dict[str, Any]:
         ft = self.frame_time_s * 1e3
-        return {
+        out: dict[str, Any] = {
             "frames": int(self.time.shape[0]),
+            "mode": self.mode,
             "muscles": list(self.muscle_names),
             "reserves": list(self.reserve_names),
             "converged_frames": int(np.sum(self.converged)),
@@ -222,6 +302,26 @@ class SOResult:
             "frame_ms_p95": float(np.percentile(ft, 95)) if ft.size else 0.0,
             "settings": {k: getattr(self.settings, k) for k in self.settings.__dataclass_fields__},
         }
+        if self.mode == "deformable" and self.time.size:
+            def peak(a: np.ndarray) -> float | None:
+                return float(np.nanmax(a)) if np.any(np.isfinite(a)) else None
+
+            out.update({
+                "converged_fraction": float(np.mean(self.converged)),
+                "body_weight_n": self.body_weight_n if np.isfinite(self.body_weight_n) else None,
+                "tf_peak_n": peak(self.tf_total_n), "tf_peak_bw": peak(self.tf_total_bw),
+                "tf_medial_peak_n": peak(self.tf_medial_n),
+                "tf_lateral_peak_n": peak(self.tf_lateral_n),
+                "pf_peak_n": peak(self.pf_total_n), "pf_peak_bw": peak(self.pf_total_bw),
+                "ligament_peak_n": {n: peak(self.ligament_force[:, j])
+                                    for j, n in enumerate(self.ligament_names)},
+                "iterations_median": float(np.median(self.iterations)),
+                "cpu_ms_median": float(np.nanmedian(self.cpu_time_s) * 1e3),
+                "not_converged": [{"frame": int(i), "time": float(self.time[i]),
+                                   "reason": self.status[i] if i < len(self.status) else ""}
+                                  for i in np.flatnonzero(~self.converged)],
+            })
+        return out
 
 
 # ------------------------------------------------------------------------------- model
@@ -361,23 +461,14 @@ def _weights(som: SOModel, F1: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, n
     return s, o
 
 
-def solve_frame(som: SOModel, qpos: np.ndarray, qvel: np.ndarray, J: np.ndarray, tau: np.ndarray,
-                x0: np.ndarray | None = None, data: Any | None = None) -> FrameSolution:
-    """Solve one frame. qpos/qvel/J from ``map_state``, tau (nc,) the inverse-dynamics forces;
-    x0: a warm start [a; x_reserve]; data: scratch MjData (made here when None)."""
-    t0 = _time.perf_counter()
-    data = mujoco.MjData(som.idm.model) if data is None else data
-    mats = frame_matrices(som, data, qpos, qvel, J)
-    nm = som.tendon_ids.shape[0]
-    A_full = np.hstack([-mats["dLdq"].T * mats["F1"][None, :], mats["G"]])  # (nc, n)
-    b_full = tau + mats["dLdq"].T @ mats["P"]  # passive tensions moved to the right-hand side
-    A, b = A_full[som.rows], b_full[som.rows]
-    n = A.shape[1]
-    lo, hi = som.min_control.copy(), som.max_control.copy()
-    s, o = _weights(som, mats["F1"], mats["P"])
+def solve_qp(som: SOModel, A: np.ndarray, b: np.ndarray, s: np.ndarray, o: np.ndarray,
+             lo: np.ndarray, hi: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, bool, str, int]:
+    """min sum w |s z + o|^p subject to A z = b, lo <= z <= hi, from the start ``x`` (clipped
+    into the bounds): DAQP for p = 2 ('auto'/'qp'), SLSQP otherwise. Returns (z, converged,
+    status, iterations)."""
     p = som.settings.exponent
+    n = A.shape[1]
     use_qp = som.settings.solver == "qp" or (som.settings.solver == "auto" and p == 2)
-    x = np.clip(np.zeros(n) if x0 is None else np.asarray(x0, float), lo, hi)
     iters = 0
     if use_qp:
         import daqp
@@ -411,6 +502,26 @@ def solve_frame(som: SOModel, qpos: np.ndarray, qvel: np.ndarray, J: np.ndarray,
         converged = bool(res.success)
         status = str(res.message)
         iters = int(res.nit)
+    return x, bool(converged), status, iters
+
+
+def solve_frame(som: SOModel, qpos: np.ndarray, qvel: np.ndarray, J: np.ndarray, tau: np.ndarray,
+                x0: np.ndarray | None = None, data: Any | None = None) -> FrameSolution:
+    """Solve one frame. qpos/qvel/J from ``map_state``, tau (nc,) the inverse-dynamics forces;
+    x0: a warm start [a; x_reserve]; data: scratch MjData (made here when None)."""
+    t0 = _time.perf_counter()
+    data = mujoco.MjData(som.idm.model) if data is None else data
+    mats = frame_matrices(som, data, qpos, qvel, J)
+    nm = som.tendon_ids.shape[0]
+    A_full = np.hstack([-mats["dLdq"].T * mats["F1"][None, :], mats["G"]])  # (nc, n)
+    b_full = tau + mats["dLdq"].T @ mats["P"]  # passive tensions moved to the right-hand side
+    A, b = A_full[som.rows], b_full[som.rows]
+    n = A.shape[1]
+    lo, hi = som.min_control.copy(), som.max_control.copy()
+    s, o = _weights(som, mats["F1"], mats["P"])
+    p = som.settings.exponent
+    x0c = np.clip(np.zeros(n) if x0 is None else np.asarray(x0, float), lo, hi)
+    x, converged, status, iters = solve_qp(som, A, b, s, o, lo, hi, x0c)
     x = np.clip(x, lo, hi)
     resid = np.zeros(som.idm.nc)
     resid[som.rows] = A @ x - b
@@ -431,16 +542,38 @@ def solve_frame(som: SOModel, qpos: np.ndarray, qvel: np.ndarray, J: np.ndarray,
 
 
 def static_optimization(pkg_or_som: Any, kin: Kinematics, id_result: IDResult,
-                        reserves: Sequence[Reserve] | None = None,
-                        settings: SOSettings | None = None) -> SOResult:
-    """Static optimization of every frame of ``kin`` against ``id_result`` (same frames),
-    serially, each frame warm-started from the previous one."""
-    som = pkg_or_som if isinstance(pkg_or_som, SOModel) else so_model(pkg_or_som, reserves, settings)
+                        reserves: Sequence[Reserve] | SOSettings | None = None,
+                        settings: SOSettings | None = None, *,
+                        out_dir: str | Path | None = None, resume: bool = False) -> SOResult:
+    """Static optimization of every frame of ``kin`` against ``id_result`` (same frames).
+
+    Rigid mode (``settings.mode``): serially, each frame warm-started from the previous one.
+    Deformable mode: a ModelPackage with secondary knee coordinates is needed; the frames run
+    through ``readysim_mj.parallel.run_frames`` (``settings.executor``/``workers``;
+    ``out_dir``/``resume``: per-frame checkpoints). ``reserves`` may be given the settings
+    directly (``static_optimization(pkg, kin, idr, SOSettings(mode="deformable"))``)."""
+    if isinstance(reserves, SOSettings):
+        if settings is not None:
+            raise ReadySimError("settings given twice (as reserves and settings)")
+        reserves, settings = None, reserves
+    if settings is not None and settings.mode not in ("rigid", "deformable"):
+        raise ReadySimError(f"SO mode {settings.mode!r}, expected 'rigid' or 'deformable'")
+    if isinstance(pkg_or_som, SOModel):
+        som = pkg_or_som
+        if settings is not None and settings is not som.settings:
+            raise ReadySimError("pass settings to so_model when giving an SOModel")
+    else:
+        som = so_model(pkg_or_som, reserves, settings)
     if id_result.generalized_forces.shape[0] != kin.n or not np.allclose(id_result.time, kin.time):
         raise ModelError(f"inverse dynamics has {id_result.generalized_forces.shape[0]} frames, "
                          f"the kinematics {kin.n}; expected the same frames")
     if tuple(kin.coordinates) != som.idm.coordinates:
         raise ModelError("kinematics coordinates differ from the model's; expected the same order")
+    if som.settings.mode == "deformable":
+        if isinstance(pkg_or_som, SOModel):
+            raise ModelError("deformable SO needs the ModelPackage (the knee's contact and "
+                             "ligaments), not an SOModel")
+        return _deformable_result(pkg_or_som, som, kin, id_result, reserves, out_dir, resume)
     qpos, qvel, _, J = map_state(som.idm, kin.q, kin.qdot, kin.qddot)
     data = mujoco.MjData(som.idm.model)
     nm, nr, nc = len(som.muscle_names), len(som.reserves), som.idm.nc
@@ -454,11 +587,60 @@ def static_optimization(pkg_or_som: Any, kin: Kinematics, id_result: IDResult,
         act[i], frc[i], rc[i], rf[i] = sol.activation, sol.muscle_force, sol.reserve_control, sol.reserve_force
         res[i], cost[i], conv[i], ft[i] = sol.torque_residual, sol.cost, sol.converged, sol.solve_s
         x0 = np.concatenate([sol.activation, sol.reserve_control]) if sol.converged else None
+    extra: dict[str, Any] = {}
+    if not isinstance(pkg_or_som, SOModel):
+        from readysim_mj.knee.equilibrium import secondary_names
+
+        names = tuple(n for n in secondary_names(pkg_or_som.meta) if n in som.idm.coordinates)
+        from readysim_mj.so.deformable import body_weight_n
+
+        extra = {"secondary_names": names,
+                 "secondary": kin.q[:, [som.idm.coordinates.index(n) for n in names]].copy(),
+                 "ligament_names": tuple(lg["name"] for lg in pkg_or_som.meta.get("ligaments", [])),
+                 "body_weight_n": body_weight_n(pkg_or_som)}
     return SOResult(time=kin.time.copy(), muscle_names=som.muscle_names,
                     reserve_names=tuple(r.name for r in som.reserves), coordinates=som.idm.coordinates,
                     activation=act, muscle_force=frc, reserve_control=rc, reserve_force=rf,
                     torque_residual=res, cost=cost, converged=conv, frame_time_s=ft,
-                    settings=som.settings, residual_names=id_result.residual_names)
+                    settings=som.settings, residual_names=id_result.residual_names, **extra)
+
+
+def _deformable_result(pkg: Any, som: SOModel, kin: Kinematics, id_result: IDResult,
+                       reserves: Sequence[Reserve] | None, out_dir: str | Path | None,
+                       resume: bool) -> SOResult:
+    from readysim_mj.so.deformable import deformable_frames
+
+    run, dm = deformable_frames(pkg, kin, id_result, reserves, som.settings, out_dir=out_dir,
+                                resume=resume)
+    n = kin.n
+    conv = np.zeros(n, bool)
+    status = []
+    for i, r in enumerate(run.results):
+        if r is None:
+            status.append(f"failed: {run.failed.get(i, 'no result')}")
+        else:
+            conv[i] = bool(r["converged"])
+            status.append(str(r["status"]))
+
+    def st(name: str) -> np.ndarray:
+        return run.stack(name)
+
+    return SOResult(
+        time=kin.time.copy(), muscle_names=som.muscle_names,
+        reserve_names=tuple(r.name for r in som.reserves), coordinates=som.idm.coordinates,
+        activation=st("activation"), muscle_force=st("muscle_force"),
+        reserve_control=st("reserve_control"), reserve_force=st("reserve_force"),
+        torque_residual=st("torque_residual"), cost=st("cost").astype(float), converged=conv,
+        frame_time_s=st("solve_s").astype(float), settings=som.settings,
+        residual_names=id_result.residual_names, mode="deformable",
+        secondary_names=dm.secondary_names, secondary=st("secondary"),
+        secondary_residual=st("secondary_residual"), ligament_names=dm.ligament_names,
+        ligament_force=st("ligament_force"), tf_total_n=st("tf_total_n").astype(float),
+        tf_medial_n=st("tf_medial_n").astype(float), tf_lateral_n=st("tf_lateral_n").astype(float),
+        tf_cop=st("tf_cop"), pf_total_n=st("pf_total_n").astype(float), pf_cop=st("pf_cop"),
+        iterations=np.nan_to_num(st("iterations").astype(float)).astype(np.int64),
+        cpu_time_s=st("cpu_s").astype(float), status=tuple(status),
+        body_weight_n=dm.body_weight_n)
 
 
 def write_so_result(result: SOResult, out_dir: str | Path, prefix: str = "so") -> dict[str, Path]:
@@ -493,5 +675,46 @@ def write_so_result(result: SOResult, out_dir: str | Path, prefix: str = "so") -
         fh.write(",".join(cols) + "\n")
         for r in rows:
             fh.write(",".join(repr(float(v)) for v in r) + "\n")
-    paths["summary"].write_text(json.dumps(result.summary(), indent=2))
+    if result.mode == "deformable" or np.any(np.isfinite(result.tf_total_n)):
+        paths["secondary"] = out / f"{prefix}_secondary.sto"
+        paths["ligaments"] = out / f"{prefix}_ligament_force.sto"
+        paths["knee"] = out / f"{prefix}_knee_loads.csv"
+        write_table(Table(columns=["time", *result.secondary_names],
+                          data=np.hstack([t, result.secondary]),
+                          header={"name": "Secondary knee coordinates (m, rad)"}, in_degrees=False),
+                    paths["secondary"])
+        write_table(Table(columns=["time", *result.ligament_names],
+                          data=np.hstack([t, result.ligament_force]),
+                          header={"name": "Ligament bundle forces (N)"}), paths["ligaments"])
+        kc = ["time", "converged", "iterations", "tf_total_n", "tf_medial_n", "tf_lateral_n",
+              "pf_total_n", "tf_total_bw", "tf_medial_bw", "tf_lateral_bw", "pf_total_bw",
+              "tf_cop_x", "tf_cop_y", "tf_cop_z", "pf_cop_x", "pf_cop_y", "pf_cop_z",
+              "cpu_ms", *[f"secondary_residual_{c}" for c in result.secondary_names]]
+        kr = np.hstack([t, result.converged[:, None].astype(float),
+                        result.iterations[:, None].astype(float),
+                        np.column_stack([result.tf_total_n, result.tf_medial_n,
+                                         result.tf_lateral_n, result.pf_total_n,
+                                         result.tf_total_bw, result.tf_medial_bw,
+                                         result.tf_lateral_bw, result.pf_total_bw]),
+                        result.tf_cop, result.pf_cop, 1e3 * result.cpu_time_s[:, None],
+                        result.secondary_residual])
+        with open(paths["knee"], "w") as fh:
+            fh.write(",".join(kc) + "\n")
+            for r in kr:
+                fh.write(",".join(repr(float(v)) for v in r) + "\n")
+    paths["summary"].write_text(json.dumps(_plain(result.summary()), indent=2))
     return paths
+
+
+def _plain(o: Any) -> Any:
+    if isinstance(o, dict):
+        return {str(k): _plain(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_plain(v) for v in o]
+    if isinstance(o, (np.floating, float)):
+        return float(o) if math.isfinite(float(o)) else None
+    if isinstance(o, (np.integer,)):
+        return int(o)
+    if isinstance(o, np.bool_):
+        return bool(o)
+    return o

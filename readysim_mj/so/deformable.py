@@ -1,0 +1,573 @@
+"""Deformable-knee static optimization: activations and the knee's secondary coordinates per frame.
+
+Unknowns per frame: activations a (M,) in [0, 1], reserve controls x (R,) and the secondary
+coordinates q_s (``secondary_names(meta)``: 5 tibiofemoral + 6 patellofemoral on lenhart2015).
+With muscle tensions F = a F1 + P (``readysim_mj.so.problem``), the generalized force balance of
+every coordinate is
+
+    T(q_s, F) - G x = 0,     T(q_s, F) = tau_s(q) + e + (dL/dq)^T F,
+
+tau_s(q) = J^T qfrc_inverse(q, 0, 0) the static generalized force of the knee model (gravity,
+minus ligament and joint springs, minus cartilage contact and limit forces: the quantity
+``readysim_mj.knee.equilibrium`` balances) and e = tau_ID - J^T qfrc_inverse_nc(q_IK, 0, 0) the
+frame's inertial and external-load share from inverse dynamics (held in coordinate space: the
+secondary motion moves the loads' points by millimetres). Primary rows are the SO's
+constraints (reserves act there only); secondary rows are the knee's equilibrium (no reserves).
+
+Sequential linearisation (a trust-region SQP), per iteration k at q_s^k:
+
+1. K = dT/dq_s (all coordinates x secondary) by forward differences at the current tensions,
+   with a secant step ``_FD`` = 50 um / 50 urad: the cartilage contact force of the converted
+   meshes is rough below ~10 um (second differences of hundreds of N over 10 um steps), so a
+   1 um derivative misleads the steps;
+2. one QP in z = [a, x, dq, sigma]: every constrained coordinate's row linearised in dq,
+   -D^T F1 a + G x - K dq (+ sigma on secondary rows) = tau + D^T P, |dq_j| within the trust
+   region, cost sum |F_i / ...|^p + reserves + (STEP_WEIGHT dq)^2 + (SLACK_WEIGHT sigma)^2 (the
+   slack keeps the QP feasible); the muscles thus act through the secondary motion too (a
+   quadriceps inserting on a free patella extends the knee through the patellar ligament);
+3. the step is taken when the true residual merit sum r_p^2 + sum (r_s scaled)^2 at
+   (q_s + dq, a, x) is below ``NONMONOTONE`` x the current one (the best iterate is kept),
+   else the trust region shrinks;
+4. converged when the secondary residuals are within eq_tol_force / eq_tol_torque, the primary
+   residual within residual_tol and the activations changed by < tol_activation.
+
+A frame that does not converge in ``max_outer`` iterations returns its best iterate with
+``converged=False`` and the reason in 'status'. Frames run through
+:func:`readysim_mj.parallel.run_frames` (model loaded once per worker; a frame warm-starts from
+its predecessor in the chunk), so the results do not depend on the executor.
+
+The static forces are evaluated on this module's own copy of the package's model (contacts
+on, every explicit pair; ~4.6 ms an evaluation on lenhart2015), not through the knee solver's
+private state.
+"""
+
+from __future__ import annotations
+
+import time as _time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import mujoco
+import numpy as np
+
+from readysim_mj.errors import ModelError, ReadySimError, SolverError
+
+__all__ = [
+    "DeformableModel",
+    "deformable_model",
+    "solve_frame_deformable",
+    "deformable_frames",
+    "deformable_task",
+    "deformable_init",
+    "deformable_frame",
+    "contact_pair_roles",
+    "body_weight_n",
+    "ContactLoad",
+]
+
+_LS = 0.05  # m: rotations count as rad x this length (and torques / this length as forces)
+_FD = 5e-5  # m or rad: a secant step, longer than the contact roughness (see module docs)
+TRUST_COLD = 0.002  # m: first trust region of a cold-started frame
+TRUST0 = 0.001  # m: first trust region of a warm-started frame
+TRUST_MAX = 0.005  # m
+STEP_WEIGHT = 10.0  # cost weight on the secondary step (per m): keeps the QP strictly convex
+SLACK_WEIGHT = 30.0
+NONMONOTONE = 1.5  # a step may raise the merit by this factor (the contact force is rough)  # cost weight on the secondary rows' slack (per N)
+
+
+@dataclass(frozen=True, eq=False)
+class DeformableModel:
+    """A deformable-mode SO model: the rigid SOModel, the package (for the knee solver), the
+    secondary coordinate indices, the primary rows constrained by the SO, the ligament names,
+    the TF and PF contact pair names ('' when absent) and the body weight (N)."""
+
+    som: Any
+    pkg: Any
+    secondary_names: tuple[str, ...]
+    sec: np.ndarray
+    prim_rows: np.ndarray
+    rot: np.ndarray
+    ligament_names: tuple[str, ...]
+    tf_pair: str
+    pf_pair: str
+    body_weight_n: float
+    lower: np.ndarray
+    upper: np.ndarray
+    cold_start: np.ndarray | None = None
+
+
+def contact_pair_roles(meta: Mapping[str, Any]) -> tuple[str, str]:
+    """(tibiofemoral pair name, patellofemoral pair name) of the package's contacts: a pair
+    whose name or meshes mention the patella is PF, the first other one TF ('' when absent)."""
+    tf, pf = "", ""
+    for p in (meta.get("contact") or {}).get("pairs", []):
+        text = " ".join(str(p.get(k, "")) for k in ("name", "target", "casting")).lower()
+        if ("patell" in text or p.get("name", "").startswith("pf")) and not pf:
+            pf = str(p["name"])
+        elif not tf:
+            tf = str(p["name"])
+    return tf, pf
+
+
+def body_weight_n(pkg: Any) -> float:
+    """Total mass (``meta['provenance']['total_mass_kg']`` or the bodies' sum) x |gravity|."""
+    prov = pkg.meta.get("provenance", {}) or {}
+    m = prov.get("total_mass_kg") or float(np.sum(pkg.model.body_mass))
+    g = float(np.linalg.norm(pkg.model.opt.gravity)) or 9.80665
+    return float(m) * g
+
+
+def deformable_model(pkg: Any, reserves: Sequence[Any] | None = None, settings: Any = None,
+                     *, som: Any = None) -> DeformableModel:
+    """DeformableModel of a ModelPackage with secondary coordinates (ModelError without)."""
+    from readysim_mj.knee.equilibrium import secondary_names
+    from readysim_mj.so.problem import SOSettings, so_model
+
+    settings = settings or SOSettings(mode="deformable")
+    som = som or so_model(pkg, reserves, settings)
+    names = secondary_names(pkg.meta)
+    if not names:
+        raise ModelError("deformable SO needs a package with secondary knee coordinates "
+                         "(meta['coordinates'][i]['role'] == 'secondary'); found none",
+                         getattr(pkg, "path", None))
+    coords = som.idm.coordinates
+    missing = [n for n in names if n not in coords]
+    if missing:
+        raise ModelError(f"secondary coordinates {missing} are not coordinates of the model")
+    sec = np.array([coords.index(n) for n in names], int)
+    prim = np.array([r for r in som.rows if r not in set(sec.tolist())], int)
+    rot = np.array([som.idm.motion_types[j] != "translational" for j in sec])
+    tf, pf = contact_pair_roles(pkg.meta)
+    ligs = tuple(lg["name"] for lg in pkg.meta.get("ligaments", []))
+    cmap = pkg.coordinate_map()
+    defaults = {c["name"]: c.get("default", 0.0) for c in pkg.meta["coordinates"]}
+    if settings.cold_start not in ("default", "kinematics"):
+        raise ReadySimError(f"cold_start {settings.cold_start!r}, expected 'default' or "
+                            "'kinematics'")
+    rng = np.array([cmap.ranges[cmap.index(n)] for n in names], float)
+    span = rng[:, 1] - rng[:, 0]
+    return DeformableModel(som=som, pkg=pkg, secondary_names=names, sec=sec, prim_rows=prim,
+                           rot=rot, ligament_names=ligs, tf_pair=tf, pf_pair=pf,
+                           body_weight_n=body_weight_n(pkg),
+                           lower=rng[:, 0] + 1e-9 * np.maximum(span, 1.0),
+                           upper=rng[:, 1] - 1e-9 * np.maximum(span, 1.0),
+                           cold_start=(np.array([float(defaults[n]) for n in names])
+                                       if settings.cold_start == "default" else None))
+
+
+# ------------------------------------------------------------------------------- per frame
+
+
+@dataclass(eq=False)
+class _KneeModel:
+    """This module's own copy of the package's model with contact on (gravity, ligaments,
+    cartilage contact, limits), its data, the coordinate map and the contact bookkeeping."""
+
+    model: Any
+    data: Any
+    cmap: Any
+    lig_ids: np.ndarray
+    lig_names: tuple[str, ...]
+    pairs: list[tuple[str, int, int]]  # (name, target mesh index, casting mesh index)
+    geom_mesh: np.ndarray
+    mesh_body: list[int]
+
+
+_KNEE_CACHE: dict[int, tuple[Any, _KneeModel]] = {}
+
+
+def _knee_model(pkg: Any) -> _KneeModel:
+    hit = _KNEE_CACHE.get(id(pkg.model))
+    if hit is not None and hit[0] is pkg.model:
+        return hit[1]
+    from readysim_mj.knee.ligaments import ligament_tendon_ids
+
+    model = pkg.model.__copy__()
+    model.opt.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_GRAVITY)
+    ligs = tuple(lg["name"] for lg in pkg.meta.get("ligaments", []))
+    lig_ids = ligament_tendon_ids(model, list(ligs)) if ligs else np.zeros((0, 2), int)
+    cmeta = pkg.meta.get("contact") or {}
+    meshes = cmeta.get("meshes", [])
+    idx = {m["name"]: k for k, m in enumerate(meshes)}
+    geom_mesh = -np.ones(model.ngeom, int)
+    mesh_body = []
+    for k, mesh in enumerate(meshes):
+        mesh_body.append(mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, mesh["body"]))
+        for g in mesh.get("geoms", []):
+            gid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, g)
+            if gid >= 0:
+                geom_mesh[gid] = k
+    pairs = [(str(p["name"]), idx.get(p.get("target"), -1), idx.get(p.get("casting"), -1))
+             for p in cmeta.get("pairs", [])]
+    km = _KneeModel(model, mujoco.MjData(model), pkg.coordinate_map(), lig_ids, ligs, pairs,
+                    geom_mesh, mesh_body)
+    if len(_KNEE_CACHE) > 4:
+        _KNEE_CACHE.clear()
+    _KNEE_CACHE[id(pkg.model)] = (pkg.model, km)
+    return km
+
+
+@dataclass(frozen=True)
+class ContactLoad:
+    """One contact pair's load: magnitude |sum of forces on the casting body| (N), medial /
+    lateral sums of normal forces (N; lateral = +z of the casting body for a right limb),
+    centre of pressure in the casting body's frame (m; NaN without contact), contacts."""
+
+    magnitude: float
+    medial: float
+    lateral: float
+    cop: np.ndarray
+    n_contacts: int
+
+
+def _contact_loads(km: _KneeModel) -> dict[str, ContactLoad]:
+    """Per contact pair, from the contacts of ``km.data`` (after mj_inverse)."""
+    m, d = km.model, km.data
+    res = np.zeros(6)
+    key = {frozenset((t, c)): (n, c) for n, t, c in km.pairs}
+    items: dict[str, list] = {n: [] for n, _, _ in km.pairs}
+    for i in range(d.ncon):
+        con = d.contact[i]
+        hit = key.get(frozenset((km.geom_mesh[con.geom1], km.geom_mesh[con.geom2])))
+        if hit is None or con.efc_address < 0:
+            continue
+        mujoco.mj_contactForce(m, d, i, res)
+        fn = float(res[0])
+        if fn <= 0:
+            continue
+        normal = np.array(con.frame[:3])
+        on2 = km.geom_mesh[con.geom2] == hit[1]  # the normal pushes geom2 along it
+        items[hit[0]].append((fn * normal if on2 else -fn * normal, fn, np.array(con.pos)))
+    out = {}
+    for name, _, cast in km.pairs:
+        its = items[name]
+        if not its or cast < 0:
+            out[name] = ContactLoad(0.0, 0.0, 0.0, np.full(3, np.nan), 0)
+            continue
+        bid = km.mesh_body[cast]
+        R, x0 = d.xmat[bid].reshape(3, 3), d.xpos[bid]
+        fv = np.array([it[0] for it in its])
+        fnv = np.array([it[1] for it in its])
+        local = (np.array([it[2] for it in its]) - x0) @ R
+        bname = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, bid) or ""
+        side = -1.0 if bname.endswith("_l") else 1.0
+        lat = side * local[:, 2] > 0
+        out[name] = ContactLoad(float(np.linalg.norm(fv.sum(axis=0))), float(fnv[~lat].sum()),
+                                float(fnv[lat].sum()),
+                                (fnv[:, None] * local).sum(axis=0) / fnv.sum(), len(its))
+    return out
+
+
+class _Static:
+    """Static generalized forces tau_s(q) = J^T qfrc_inverse(q, 0, 0) with contact, and the
+    muscles' length Jacobians, at one primary pose (secondary coordinates varied)."""
+
+    def __init__(self, dm: DeformableModel, base: np.ndarray) -> None:
+        self.km = _knee_model(dm.pkg)
+        self.jmap = self.km.cmap.jacobian(base)
+        self.qpos0 = self.km.cmap.qpos(base)
+        adr = {lk.coordinate: lk.qpos_adr for lk in self.km.cmap.links if lk.function is None}
+        dep = {lk.coordinate for lk in self.km.cmap.links if lk.function is not None}
+        self.fast = (np.array([adr[n] for n in dm.secondary_names], int)
+                     if all(n in adr and n not in dep for n in dm.secondary_names) else None)
+        self.base = base
+        self.dm = dm
+
+    def eval(self, qs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(tau_s (nc,), dL/dq (M, nc)) at the secondary coordinates qs."""
+        from readysim_mj.knee.ligaments import tendon_jacobian
+
+        m, d = self.km.model, self.km.data
+        if self.fast is not None:
+            d.qpos[:] = self.qpos0
+            d.qpos[self.fast] = qs
+        else:
+            c = self.base.copy()
+            c[self.dm.sec] = qs
+            d.qpos[:] = self.km.cmap.qpos(c)
+        d.qvel[:] = 0.0
+        d.qacc[:] = 0.0
+        mujoco.mj_inverse(m, d)
+        tau = self.jmap.T @ d.qfrc_inverse
+        TJ = tendon_jacobian(m, d)[self.dm.som.tendon_ids]
+        return tau, TJ @ self.jmap
+
+    def report(self) -> dict[str, Any]:
+        """Contacts (by pair name) and ligament forces at the last ``eval``."""
+        km = self.km
+        lig = np.zeros(len(km.lig_names))
+        if len(km.lig_names):
+            from readysim_mj.knee.ligaments import ligament_forces
+
+            lig = np.asarray(ligament_forces(km.model, km.data, km.lig_ids), float)
+        return {"contacts": _contact_loads(km), "ligament_names": km.lig_names,
+                "ligament_force": lig}
+
+
+def _ls_solve(K: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """K^-1 B, least squares when K is (near) singular."""
+    try:
+        if np.linalg.cond(K) < 1e12:
+            return np.linalg.solve(K, B)
+    except np.linalg.LinAlgError:
+        pass
+    return np.linalg.lstsq(K, B, rcond=1e-12)[0]
+
+
+def _static_nc(dm: DeformableModel, data: Any, qpos: np.ndarray, J: np.ndarray) -> np.ndarray:
+    """J^T qfrc_inverse at zero velocity/acceleration on the ID model (no constraints)."""
+    m = dm.som.idm.model
+    data.qpos[:] = qpos
+    data.qvel[:] = 0.0
+    data.qacc[:] = 0.0
+    mujoco.mj_inverse(m, data)
+    return J.T @ data.qfrc_inverse
+
+
+def solve_frame_deformable(dm: DeformableModel, q: np.ndarray, qdot: np.ndarray, tau: np.ndarray,
+                           warm: Mapping[str, np.ndarray] | None = None,
+                           data: Any | None = None) -> dict[str, np.ndarray]:
+    """One deformable frame. q, qdot (nc,): the kinematics (secondary entries: the start when
+    there is no warm start); tau (nc,): inverse dynamics at q. warm: the previous frame's result
+    (its 'secondary', 'activation', 'reserve_control', 'muscle_force' start this one). Returns
+    the frame's arrays (see :func:`deformable_frames`).
+
+    Each linearisation solves one QP in z = [a, x, dq, sigma]: the constraints of every
+    constrained coordinate, linearised in the secondary step dq (|dq_j| <= trust region),
+    with slacks sigma on the secondary rows (weight ``SLACK_WEIGHT``, so the QP is always
+    feasible) and a small cost on dq; a step whose actual residual is not smaller is refused
+    and the trust region shrunk."""
+    from readysim_mj.so.inverse_dynamics import map_state
+    from readysim_mj.so.problem import _weights, frame_matrices, solve_qp
+
+    t0, c0 = _time.perf_counter(), _time.process_time()
+    som, st = dm.som, dm.som.settings
+    idm = som.idm
+    data = mujoco.MjData(idm.model) if data is None else data
+    q = np.asarray(q, float).copy()
+    qdot = np.asarray(qdot, float)
+    nm, nr, ns = len(som.muscle_names), len(som.reserves), len(dm.sec)
+    sec, prim = dm.sec, dm.prim_rows
+    rows = np.concatenate([prim, sec])
+    qpos0, _, _, J0 = map_state(idm, q, qdot)
+    extra = np.asarray(tau, float) - _static_nc(dm, data, qpos0, J0)  # inertia and external loads
+    usable = warm is not None and bool(np.all(np.isfinite(warm["secondary"])))
+    qs = (np.asarray(warm["secondary"], float).copy() if usable
+          else (dm.cold_start.copy() if dm.cold_start is not None else q[sec].copy()))
+    lo_s, hi_s = dm.lower, dm.upper
+    qs = np.clip(qs, lo_s, hi_s)
+    nx = nm + nr
+    x = (np.concatenate([warm["activation"], warm["reserve_control"]]) if usable
+         else np.zeros(nx))
+    lo_x, hi_x = som.min_control.copy(), som.max_control.copy()
+    x = np.clip(x, lo_x, hi_x)
+    static = _Static(dm, q)
+    scale = np.where(dm.rot, _LS, 1.0)  # dq -> m
+    rscale = np.where(dm.rot, 1.0 / _LS, 1.0)  # secondary residual -> N
+    tol_s = np.where(dm.rot, st.eq_tol_torque, st.eq_tol_force)
+    trust = TRUST0 if usable else TRUST_COLD
+    cache: dict[str, Any] = {}
+
+    def state(qs_: np.ndarray) -> dict[str, Any]:
+        c = q.copy()
+        c[sec] = qs_
+        qpos, qvel, _, J = map_state(idm, c, qdot)
+        mats = frame_matrices(som, data, qpos, qvel, J)
+        tau_s, D = static.eval(qs_)
+        return {"qs": qs_.copy(), "mats": mats, "tau": tau_s + extra, "D": D}
+
+    def residual(S: dict[str, Any], z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(muscle tensions F, primary residual achieved - needed, secondary residual r)."""
+        mats = S["mats"]
+        F = z[:nm] * mats["F1"] + mats["P"]
+        T = S["tau"] + S["D"].T @ F
+        rp = mats["G"][prim] @ z[nm:] - T[prim]
+        return F, rp, T[sec]
+
+    def merit(rp: np.ndarray, rs: np.ndarray) -> float:
+        return float(np.sum(rp ** 2) + np.sum((rs * rscale) ** 2))
+
+    S = state(qs)
+    F, rp, rs = residual(S, x)
+    phi = merit(rp, rs)
+    best = (phi, qs, x, F, rp, rs, float("nan"))
+    converged, reason = False, f"no convergence in {st.max_outer} linearisations"
+    it = 0
+    cost = float("nan")
+    K = None
+    status = ""
+    try:
+        while it < st.max_outer:
+            it += 1
+            if K is None:
+                K = np.zeros((idm.nc, ns))
+                T0 = S["tau"] + S["D"].T @ F
+                for j in range(ns):
+                    xp = qs.copy()
+                    h = _FD if xp[j] + _FD <= hi_s[j] else -_FD
+                    xp[j] += h
+                    tj, Dj = static.eval(xp)
+                    K[:, j] = (tj + extra + Dj.T @ F - T0) / h
+                cache["K"] = K
+            mats = S["mats"]
+            D = S["D"]
+            # rows: -D^T F1 a + G x - K dq (+ sigma on secondary rows) = tau + D^T P
+            A = np.zeros((rows.shape[0], nx + 2 * ns))
+            A[:, :nm] = -D[:, rows].T * mats["F1"][None, :]
+            A[:, nm:nx] = mats["G"][rows]
+            A[:, nx:nx + ns] = -K[rows]
+            A[prim.shape[0]:, nx + ns:] = np.diag(1.0 / rscale)
+            b = S["tau"][rows] + D[:, rows].T @ mats["P"]
+            s_, o_ = _weights(som, mats["F1"], mats["P"])
+            sw = np.concatenate([s_, np.full(ns, STEP_WEIGHT) * scale,
+                                 np.full(ns, SLACK_WEIGHT)])
+            ow = np.concatenate([o_, np.zeros(2 * ns)])
+            lo_dq = np.maximum(-trust / scale, lo_s - qs)
+            hi_dq = np.minimum(trust / scale, hi_s - qs)
+            lo = np.concatenate([lo_x, lo_dq, np.full(ns, -np.inf)])
+            hi = np.concatenate([hi_x, hi_dq, np.full(ns, np.inf)])
+            z0 = np.concatenate([x, np.zeros(2 * ns)])
+            zs, qp_ok, status, _ = solve_qp(som, A, b, sw, ow, lo, hi, np.clip(z0, lo, hi))
+            if not np.all(np.isfinite(zs)):
+                reason = f"QP failed ({status})"
+                break
+            zs = np.clip(zs, lo, hi)
+            xn, dq = zs[:nx], zs[nx:nx + ns]
+            Sn = state(qs + dq)
+            Fn, rpn, rsn = residual(Sn, xn)
+            phin = merit(rpn, rsn)
+            step = float(np.max(np.abs(dq * scale)))
+            da = float(np.max(np.abs(xn[:nm] - x[:nm]), initial=0.0))
+            if phin <= NONMONOTONE * phi or step < st.tol_secondary:
+                qs, x, F, rp, rs, phi, S = Sn["qs"], xn, Fn, rpn, rsn, phin, Sn
+                cost = float(np.sum(np.abs(s_ * xn + o_) ** som.settings.exponent))
+                K = None
+                if phin < best[0]:
+                    best = (phin, qs, x, F, rp, rs, cost)
+                if step > 0.5 * trust:
+                    trust = min(2.0 * trust, TRUST_MAX)
+                ok = (bool(np.all(np.abs(rs) <= tol_s))
+                      and float(np.max(np.abs(rp), initial=0.0)) <= st.residual_tol)
+                if ok and qp_ok and da < st.tol_activation:
+                    converged, reason = True, "converged"
+                    break
+            else:
+                trust *= 0.25
+                if trust < 1e-7:
+                    reason = "stalled: the trust region collapsed"
+                    break
+                continue
+        if not converged:  # report the best iterate, flagged
+            _, qs, x, F, rp, rs, cost = best
+        if not converged and reason.startswith("no convergence"):
+            reason += (f" (secondary residual {np.max(np.abs(rs) / tol_s):.3g} x tol, primary "
+                       f"{np.max(np.abs(rp), initial=0.0):.3g}, QP {status})")
+    except (SolverError, ReadySimError, np.linalg.LinAlgError) as e:
+        reason = f"{type(e).__name__}: {e}"
+        converged = False
+    static.eval(qs)  # the knee solver's data at the solution, for the loads
+    report = static.report()
+    return _frame_result(dm, x, F, qs, report, rp, rs, converged, reason, it,
+                         _time.perf_counter() - t0, _time.process_time() - c0, cost)
+
+
+def _frame_result(dm: DeformableModel, x: np.ndarray, F: np.ndarray, qs: np.ndarray,
+                  report: Mapping[str, Any], rp: np.ndarray, rs: np.ndarray, converged: bool,
+                  reason: str, it: int, wall: float, cpu: float,
+                  cost: float) -> dict[str, np.ndarray]:
+    som = dm.som
+    nm, nc = len(som.muscle_names), som.idm.nc
+    resid = np.zeros(nc)
+    resid[dm.prim_rows] = rp
+    resid[dm.sec] = rs
+    lig = np.full(len(dm.ligament_names), np.nan)
+    if tuple(report["ligament_names"]) == dm.ligament_names:
+        lig = np.asarray(report["ligament_force"], float)
+
+    def contact(name: str) -> tuple[float, float, float, np.ndarray, float]:
+        cf = report["contacts"].get(name) if name else None
+        if cf is None:
+            return np.nan, np.nan, np.nan, np.full(3, np.nan), np.nan
+        return cf.magnitude, cf.medial, cf.lateral, np.asarray(cf.cop, float), float(cf.n_contacts)
+
+    tf, pf = contact(dm.tf_pair), contact(dm.pf_pair)
+    a = x[:nm]
+    return {
+        "activation": a, "muscle_force": np.asarray(F, float), "reserve_control": x[nm:],
+        "reserve_force": x[nm:] * np.array([r.optimal_force for r in som.reserves]),
+        "torque_residual": resid, "cost": np.float64(cost), "converged": np.bool_(converged),
+        "solve_s": np.float64(wall), "cpu_s": np.float64(cpu), "iterations": np.int64(it),
+        "secondary": np.asarray(qs, float), "secondary_residual": np.asarray(rs, float),
+        "ligament_force": lig,
+        "tf_total_n": np.float64(tf[0]), "tf_medial_n": np.float64(tf[1]),
+        "tf_lateral_n": np.float64(tf[2]), "tf_cop": tf[3], "tf_contacts": np.float64(tf[4]),
+        "pf_total_n": np.float64(pf[0]), "pf_cop": pf[3], "pf_contacts": np.float64(pf[4]),
+        "status": np.array(reason[:300]),
+    }
+
+
+# ------------------------------------------------------------------------------- frame task
+
+
+def deformable_task(package_path: str | Path, reserves: Sequence[Any] | None, settings: Any) -> Any:
+    """The deformable SO as a :class:`readysim_mj.parallel.FrameTask`: frames {q, qdot, tau}."""
+    from readysim_mj.parallel import FrameTask
+
+    return FrameTask("readysim_mj.so.deformable:deformable_frame",
+                     "readysim_mj.so.deformable:deformable_init",
+                     (str(package_path), None if reserves is None else tuple(reserves), settings),
+                     "so-deformable")
+
+
+def deformable_init(package_path: str, reserves: Sequence[Any] | None, settings: Any) -> tuple[Any, Any]:
+    """Worker state: (DeformableModel, scratch MjData), the package loaded once per worker."""
+    from readysim_mj.mjcf.package import load_package
+
+    dm = deformable_model(load_package(package_path), reserves, settings)
+    return dm, mujoco.MjData(dm.som.idm.model)
+
+
+def deformable_frame(state: tuple[Any, Any], frame: Mapping[str, np.ndarray],
+                     warm: Mapping[str, np.ndarray] | None) -> dict[str, np.ndarray]:
+    """One frame of the task, warm-started from its predecessor (its best iterate when it did
+    not converge)."""
+    dm, data = state
+    return solve_frame_deformable(dm, frame["q"], frame["qdot"], frame["tau"], warm, data)
+
+
+def deformable_frames(pkg: Any, kin: Any, id_result: Any, reserves: Sequence[Any] | None,
+                      settings: Any, *, out_dir: str | Path | None = None, resume: bool = False,
+                      progress: bool = False, chunk: int | None = None) -> tuple[Any, Any]:
+    """Run every frame through ``run_frames`` (settings.executor/workers) and return
+    (FrameRun, DeformableModel). A package without a path on disk runs serially in this
+    process (a pool's workers load the package from its path)."""
+    from readysim_mj.parallel import FrameRun, run_frames
+
+    frames = [{"q": kin.q[i], "qdot": kin.qdot[i], "tau": id_result.generalized_forces[i]}
+              for i in range(kin.n)]
+    path = getattr(pkg, "path", None)
+    if path is not None and (Path(path) / "readysim.json").is_file():
+        task = deformable_task(path, reserves, settings)
+        run = run_frames(task, frames, executor=settings.executor, workers=settings.workers,
+                         out_dir=out_dir, resume=resume, progress=progress, chunk=chunk)
+        dm = deformable_model(pkg, reserves, settings)
+        return run, dm
+    if settings.executor != "serial":
+        raise ReadySimError("a package held only in memory runs serially; save it (a path with "
+                            "readysim.json) to use executor " + repr(settings.executor))
+    from readysim_mj.parallel import DEFAULT_CHUNK
+
+    dm = deformable_model(pkg, reserves, settings)
+    data = mujoco.MjData(dm.som.idm.model)
+    ch = DEFAULT_CHUNK if chunk is None else int(chunk)
+    t0 = _time.perf_counter()
+    results: list[Any] = []
+    for i, fr in enumerate(frames):
+        warm = results[-1] if results and i % ch else None
+        results.append(deformable_frame((dm, data), fr, warm))
+    run = FrameRun(results=tuple(results), failed={}, computed=np.ones(len(frames), bool),
+                   retried_chunks=(), executor="serial", chunk=ch, workers=1,
+                   wall_s=_time.perf_counter() - t0)
+    return run, dm

@@ -1,0 +1,214 @@
+"""Deformable-mode static optimization: a secondary coordinate solved with the activations."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import pytest
+
+from readysim_mj.errors import ModelError, ReadySimError
+from readysim_mj.mjcf.package import ModelPackage
+from readysim_mj.so import (
+    Kinematics,
+    SOResult,
+    SOSettings,
+    contact_pair_roles,
+    deformable_model,
+    inverse_dynamics,
+    solve_frame_deformable,
+    static_optimization,
+    write_so_result,
+)
+
+K_SPRING = 2.0e4  # N/m
+LEN = 0.4
+MASS = 3.0
+
+
+def _muscle(name: str, f0: float = 1000.0) -> dict:
+    return {"name": name, "tendon": name, "type": "Millard2012EquilibriumMuscle",
+            "max_isometric_force": f0, "optimal_fiber_length": 0.1,
+            "tendon_slack_length": 0.32, "pennation_angle_at_optimal": 0.0,
+            "max_contraction_velocity": 10.0, "curves": {}}
+
+
+def _slider_pendulum() -> ModelPackage:
+    """A link on a hinge (primary theta), a small body on it sliding along the link's x axis
+    on a spring (secondary s), and two muscles from the ground to that body."""
+    spec = mujoco.MjSpec()
+    spec.compiler.degree = False
+    spec.option.gravity = [0, -9.81, 0]
+    w = spec.worldbody
+    link = w.add_body(name="link")
+    link.add_joint(name="theta", type=mujoco.mjtJoint.mjJNT_HINGE, axis=[0, 0, 1])
+    link.add_geom(type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[0.02], pos=[0, -LEN, 0])
+    link.ipos = [0, -LEN, 0]
+    link.mass = MASS
+    link.inertia = [0.05, 0.05, 0.05]
+    link.explicitinertial = True
+    sl = link.add_body(name="slider", pos=[0, -0.1, 0])
+    sl.add_joint(name="s", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[1, 0, 0], stiffness=K_SPRING)
+    sl.add_geom(type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[0.01])
+    sl.mass = 0.05
+    sl.inertia = [1e-4, 1e-4, 1e-4]
+    sl.explicitinertial = True
+    meta_m = []
+    for name, sx in (("flexor", 0.06), ("extensor", -0.06)):
+        w.add_site(name=f"{name}_o", pos=[sx, 0.3, 0])
+        sl.add_site(name=f"{name}_i", pos=[0.0, -0.02, 0])
+        t = spec.add_tendon(name=name)
+        t.wrap_site(f"{name}_o")
+        t.wrap_site(f"{name}_i")
+        meta_m.append(_muscle(name))
+    model = spec.compile()
+    meta = {"coordinates": [
+        {"name": "theta", "motion_type": "rotational", "default": 0.0, "range": [-3, 3],
+         "locked": False, "role": "primary"},
+        {"name": "s", "motion_type": "translational", "default": 0.0, "range": [-0.05, 0.05],
+         "locked": False, "role": "secondary"}],
+        "joints": [{"joint": "theta", "coordinate": "theta", "function": None},
+                   {"joint": "s", "coordinate": "s", "function": None}],
+        "muscles": meta_m, "provenance": {"total_mass_kg": 3.05}}
+    return ModelPackage(path=None, model=model, spec=spec, meta=meta)
+
+
+def _kin(n: int = 4) -> Kinematics:
+    t = np.linspace(0.0, 0.3, n)
+    q = np.column_stack([0.3 + 0.5 * t, np.zeros(n)])
+    qd = np.column_stack([np.full(n, 0.5), np.zeros(n)])
+    return Kinematics(time=t, coordinates=("theta", "s"), q=q, qdot=qd, qddot=np.zeros_like(q))
+
+
+def _tendon_dir_x(pkg: ModelPackage, q: np.ndarray) -> np.ndarray:
+    """dL/ds of each muscle at q (the tension's pull on the slider along x is -F dL/ds)."""
+    d = mujoco.MjData(pkg.model)
+    d.qpos[:] = q
+    mujoco.mj_forward(pkg.model, d)
+    from readysim_mj.knee.ligaments import tendon_jacobian
+
+    return tendon_jacobian(pkg.model, d)[:, 1]
+
+
+def test_deformable_frame_balances_the_secondary_spring() -> None:
+    pkg = _slider_pendulum()
+    kin = _kin(3)
+    idr = inverse_dynamics(pkg, kin)
+    so = static_optimization(pkg, kin, idr, SOSettings(mode="deformable"))
+    assert so.mode == "deformable" and so.secondary_names == ("s",)
+    assert so.converged.all(), so.status
+    # muscles hold the pendulum: the primary residual vanishes, reserves stay small
+    assert np.max(np.abs(so.torque_residual[:, 0])) <= 1.0
+    assert np.max(np.abs(so.muscle_force)) > 10.0
+    # the slider deflects until the spring balances the tensions' pull along x (gravity on
+    # the 50 g slider along x is m g sin(theta))
+    for i in range(kin.n):
+        q = np.array([kin.q[i, 0], so.secondary[i, 0]])
+        dl = _tendon_dir_x(pkg, q)
+        pull = -float(dl @ so.muscle_force[i])
+        grav = -0.05 * 9.81 * np.sin(kin.q[i, 0])
+        assert abs(so.secondary[i, 0]) > 1e-5
+        assert K_SPRING * so.secondary[i, 0] == pytest.approx(-(pull + grav) * -1.0, abs=0.15)
+    assert np.max(np.abs(so.secondary_residual)) <= SOSettings().eq_tol_force
+    # no contact pairs and no ligaments: the knee loads are NaN, the frames report iterations
+    assert np.isnan(so.tf_total_n).all() and so.ligament_force.shape == (3, 0)
+    assert (so.iterations >= 1).all()
+
+
+def test_deformable_differs_from_rigid_and_rigid_fills_nan() -> None:
+    pkg = _slider_pendulum()
+    kin = _kin(3)
+    idr = inverse_dynamics(pkg, kin)
+    rigid = static_optimization(pkg, kin, idr, SOSettings())
+    assert rigid.mode == "rigid" and np.isnan(rigid.tf_total_n).all()
+    assert rigid.tf_cop.shape == (3, 3) and np.isnan(rigid.tf_total_bw).all()
+    np.testing.assert_array_equal(rigid.secondary[:, 0], kin.q[:, 1])
+    deform = static_optimization(pkg, kin, idr, SOSettings(mode="deformable"))
+    assert not np.allclose(deform.secondary, rigid.secondary)
+    # the same call, positionally and by keyword, gives the same rigid numbers
+    again = static_optimization(pkg, kin, idr, None, SOSettings())
+    np.testing.assert_array_equal(again.activation, rigid.activation)
+
+
+def test_warm_start_from_previous_frame_is_deterministic() -> None:
+    pkg = _slider_pendulum()
+    kin = _kin(2)
+    idr = inverse_dynamics(pkg, kin)
+    dm = deformable_model(pkg, None, SOSettings(mode="deformable"))
+    a = solve_frame_deformable(dm, kin.q[0], kin.qdot[0], idr.generalized_forces[0])
+    b1 = solve_frame_deformable(dm, kin.q[1], kin.qdot[1], idr.generalized_forces[1], a)
+    b2 = solve_frame_deformable(dm, kin.q[1], kin.qdot[1], idr.generalized_forces[1], a)
+    for k in ("activation", "secondary", "torque_residual"):
+        np.testing.assert_array_equal(b1[k], b2[k])
+    assert bool(b1["converged"]) and int(b1["iterations"]) <= int(a["iterations"]) + 5
+
+
+def test_writer_writes_knee_tables_and_summary(tmp_path: Path) -> None:
+    pkg = _slider_pendulum()
+    kin = _kin(2)
+    idr = inverse_dynamics(pkg, kin)
+    so = static_optimization(pkg, kin, idr, SOSettings(mode="deformable"))
+    paths = write_so_result(so, tmp_path, "x")
+    for k in ("secondary", "ligaments", "knee", "summary", "activation"):
+        assert paths[k].is_file()
+    head = paths["knee"].read_text().splitlines()[0].split(",")
+    assert {"tf_total_n", "tf_medial_bw", "pf_total_n", "secondary_residual_s"} <= set(head)
+    doc = json.loads(paths["summary"].read_text())
+    assert doc["mode"] == "deformable" and doc["converged_fraction"] == 1.0
+    assert doc["tf_peak_n"] is None  # no contact in this model: no number, not NaN
+
+
+def test_errors_are_clear() -> None:
+    pkg = _slider_pendulum()
+    kin = _kin(2)
+    idr = inverse_dynamics(pkg, kin)
+    with pytest.raises(ReadySimError, match="mode"):
+        static_optimization(pkg, kin, idr, SOSettings(mode="elastic"))
+    with pytest.raises(ReadySimError, match="serially"):
+        static_optimization(pkg, kin, idr, SOSettings(mode="deformable", executor="process"))
+    meta = dict(pkg.meta)
+    meta["coordinates"] = [dict(c, role="primary") for c in pkg.meta["coordinates"]]
+    flat = ModelPackage(path=None, model=pkg.model, spec=pkg.spec, meta=meta)
+    with pytest.raises(ModelError, match="secondary"):
+        static_optimization(flat, kin, idr, SOSettings(mode="deformable"))
+
+
+def test_contact_pair_roles() -> None:
+    lenhart = {"contact": {"pairs": [{"name": "tf_contact", "target": "femur_cartilage",
+                                      "casting": "tibia_cartilage"},
+                                     {"name": "pf_contact", "target": "femur_cartilage",
+                                      "casting": "patella_cartilage"}]}}
+    dm = {"contact": {"pairs": [{"name": "pf_contact", "target": "femur_implant",
+                                 "casting": "patella_implant"},
+                                {"name": "knee_contact", "target": "femur_implant",
+                                 "casting": "tibia_implant"}]}}
+    assert contact_pair_roles(lenhart) == ("tf_contact", "pf_contact")
+    assert contact_pair_roles(dm) == ("knee_contact", "pf_contact")
+    assert contact_pair_roles({}) == ("", "")
+
+
+def test_result_defaults_are_nan_shaped() -> None:
+    n = 3
+    r = SOResult(time=np.arange(n, dtype=float), muscle_names=("m",), reserve_names=(),
+                 coordinates=("q",), activation=np.zeros((n, 1)), muscle_force=np.zeros((n, 1)),
+                 reserve_control=np.zeros((n, 0)), reserve_force=np.zeros((n, 0)),
+                 torque_residual=np.zeros((n, 1)), cost=np.zeros(n), converged=np.ones(n, bool),
+                 frame_time_s=np.zeros(n), ligament_names=("a", "b"), body_weight_n=600.0)
+    assert r.ligament_force.shape == (n, 2) and np.isnan(r.ligament_force).all()
+    assert r.pf_cop.shape == (n, 3) and r.iterations.dtype.kind == "i"
+    r2 = SOResult(**{**r.__dict__, "tf_total_n": np.array([600.0, 1200.0, 0.0])})
+    np.testing.assert_allclose(r2.tf_total_bw, [1.0, 2.0, 0.0])
+
+
+@pytest.mark.slow
+def test_so_healthy_quick(shared_data: Path) -> None:
+    from readysim_mj.checks.registry import CheckContext
+    from readysim_mj.checks.so_checks import validate_so_healthy
+
+    res = validate_so_healthy(CheckContext(data_dir=shared_data, quick=True))
+    m = res.metrics
+    assert m["frames"] == 4
+    assert 1.0 < m["tf_median_bw_all_frames"] < 8.0 and m["pf_peak_bw_all_frames"] >= 0.0
+    assert m["ligament_total_peak_n"] > 0.0
