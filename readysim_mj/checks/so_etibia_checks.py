@@ -1,0 +1,246 @@
+"""`validate so-etibia`: predicted tibiofemoral contact force vs the eTibia measurement (DM).
+
+Knee Grand Challenge subject DM, overground gait og3..og6, each over its right gait cycle (right
+heel strike to right heel strike from the plates, 20 N threshold), time-normalised to 101 points
+(:mod:`readysim_mj.so.etibia`). Modes:
+
+- ``rigid``: marker IK with knee flexion and adduction from the markers and the other secondary
+  coordinates functions of flexion (passive equilibrium, smoothed), ID, rigid SO (stress cost,
+  p = 2), contact force as the knee's joint reaction split medial/lateral by moment balance
+  about the femoral condyles' contact points (:mod:`readysim_mj.so.reaction`);
+- ``deformable``: the SO's own contact force with the secondary coordinates in equilibrium,
+  when ``SOSettings(mode="deformable")`` exists (detected by a two-frame probe), on
+  ``deformable_frames`` frames a trial (option; 6, quick 3); it is the mode judged when at least
+  ``MIN_CONVERGED`` of its frames converged, else it is reported and the rigid mode judged.
+
+The one calibrated parameter, a strength factor on the knee-crossing muscles, is chosen on og3
+and og4 only (grid ``STRENGTH_FACTORS``, least total + medial RMSE); og5 and og6 are held out and
+judged. The measured force never enters a prediction. Baseline: a straight line in the right
+foot's vertical GRF fitted by least squares to the measured force itself (all trials run).
+Quick: trial og5 only, markers down-sampled by 4, no calibration (factor 1).
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+
+from readysim_mj.checks.registry import CheckContext, CheckResult, register
+from readysim_mj.errors import ReadySimError
+
+CALIBRATION = ("og3", "og4")
+HELD_OUT = ("og5", "og6")
+QUICK_TRIALS = ("og5",)
+PARTS = ("total", "medial", "lateral")
+MIN_CONVERGED = 0.5  # the deformable mode is judged when at least this share of frames converged
+ANCHORS = [
+    "anchor: Thelen et al. 2014 (J Biomech Eng 136:021033, concurrent musculoskeletal and knee "
+    "contact on the Grand Challenge data): RMSE 0.26 / 0.42 / 0.51 BW medial / lateral / total",
+    "anchor: Grand Challenge winners (Fregly et al. 2012, J Orthop Res 30:503; Kinney et al. "
+    "2013): mean RMS error 229-312 N medial, 238-326 N lateral; best R^2 0.91 medial, 0.70 lateral",
+    "anchor (issue 7): the GRF-line baseline reaches about 0.34 BW total and 0.22 BW medial RMSE",
+]
+
+
+def _metrics(trials: list[Any], suffix: str) -> dict[str, float]:
+    """total/medial/lateral RMSE and R^2 (BW, pooled over trials' 101 points) and peak errors."""
+    from readysim_mj.so.etibia import force_metrics, peak_values
+
+    out: dict[str, float] = {}
+    for part in PARTS:
+        p = np.concatenate([t.predicted_bw[part] for t in trials])
+        m = np.concatenate([t.measured_bw[part] for t in trials])
+        fm = force_metrics(p, m)
+        out[f"{part}_rmse_bw{suffix}"] = fm["rmse"]
+        out[f"{part}_r2{suffix}"] = fm["r2"]
+        out[f"{part}_bias_bw{suffix}"] = fm["bias"]
+    e1, e2 = [], []
+    for t in trials:
+        pp = peak_values(t.predicted_bw["total"], t.pct)
+        mp = peak_values(t.measured_bw["total"], t.pct)
+        e1.append(pp[0] - mp[0])
+        e2.append(pp[1] - mp[1])
+    out[f"first_peak_err_bw{suffix}"] = float(np.mean(np.abs(e1)))
+    out[f"second_peak_err_bw{suffix}"] = float(np.mean(np.abs(e2)))
+    out[f"first_peak_bias_bw{suffix}"] = float(np.mean(e1))
+    out[f"second_peak_bias_bw{suffix}"] = float(np.mean(e2))
+    return out
+
+
+def _mode_metrics(trials: list[Any]) -> dict[str, float]:
+    out = _metrics(trials, "")
+    held = [t for t in trials if t.name in HELD_OUT]
+    if held:
+        out.update(_metrics(held, "_og56"))
+    return out
+
+
+def _trial_rows(trials: list[Any], mode: str) -> list[dict[str, Any]]:
+    from readysim_mj.so.etibia import force_metrics, peak_values
+
+    rows = []
+    for t in trials:
+        row: dict[str, Any] = {"mode": mode, "trial": t.name, "frames": t.frames,
+                               "cycle_s": t.cycle[1] - t.cycle[0],
+                               "converged": t.converged_fraction, "cpu_s": t.seconds}
+        for part in PARTS:
+            fm = force_metrics(t.predicted_bw[part], t.measured_bw[part])
+            row[f"{part}_rmse_bw"] = fm["rmse"]
+            row[f"{part}_r2"] = fm["r2"]
+        pp, mp = peak_values(t.predicted_bw["total"], t.pct), peak_values(t.measured_bw["total"], t.pct)
+        row.update(pred_peak1_bw=pp[0], meas_peak1_bw=mp[0], pred_peak2_bw=pp[1], meas_peak2_bw=mp[1])
+        rows.append(row)
+    return rows
+
+
+def _curve_rows(trials: list[Any], mode: str) -> list[dict[str, Any]]:
+    rows = []
+    for t in trials:
+        for k in range(0, 101, 5):
+            row: dict[str, Any] = {"mode": mode, "trial": t.name, "pct": float(t.pct[k])}
+            for part in PARTS:
+                row[f"pred_{part}_bw"] = float(t.predicted_bw[part][k])
+                row[f"meas_{part}_bw"] = float(t.measured_bw[part][k])
+            row["grf_vertical_bw"] = float(t.grf_vertical[k] / t.body_weight_n)
+            rows.append(row)
+    return rows
+
+
+def _baseline(trials: list[Any], suffix: str = "") -> dict[str, float]:
+    from readysim_mj.so.etibia import grf_line_baseline
+
+    out = {}
+    g = np.concatenate([t.grf_vertical / t.body_weight_n for t in trials])
+    for part in PARTS:
+        m = np.concatenate([t.measured_bw[part] for t in trials])
+        a, b, rmse = grf_line_baseline(g, m)
+        out[f"baseline_grf_fit_{part}_rmse_bw{suffix}"] = rmse
+        out[f"baseline_grf_fit_{part}_coef{suffix}"] = [a, b]
+    return out
+
+
+@register("validate", "so-etibia", "DM's predicted TF contact force vs the eTibia implant over gait "
+          "(og3-og6; calibrated on og3-og4, judged on og5-og6)")
+def validate_so_etibia(ctx: CheckContext) -> CheckResult:
+    """Predicted tibiofemoral contact force (rigid reaction; deformable when available) vs eTibia."""
+    from readysim_mj.so.etibia import (
+        STRENGTH_FACTORS,
+        TRIALS,
+        calibrate_knee_strength,
+        deformable_available,
+        predict,
+        setup,
+        trial_inputs,
+    )
+
+    model = str(ctx.options.get("model", "DM"))
+    if model != "DM":
+        raise ReadySimError(f"so-etibia runs on the instrumented-implant subject DM, found --model {model}")
+    data = ctx.require_data()
+    t_start, c_start = time.perf_counter(), time.process_time()
+    su = setup(data, cache_dir=ctx.cache_dir, package=ctx.options.get("package"))
+    names = QUICK_TRIALS if ctx.quick else TRIALS
+    notes: list[str] = []
+    tables: dict[str, list[dict[str, Any]]] = {}
+    metrics: dict[str, Any] = {"trials": len(names), "body_weight_n": None}
+
+    # ---------------------------------------------------------------- rigid
+    t0 = time.perf_counter()
+    inputs = {n: trial_inputs(su, n, "rigid", quick=ctx.quick) for n in names}
+    if ctx.quick:
+        factor, calib = 1.0, []
+    else:
+        factor, calib = calibrate_knee_strength(su, [inputs[n] for n in CALIBRATION], STRENGTH_FACTORS)
+    rigid = [predict(su, inputs[n], knee_strength=factor) for n in names]
+    rigid_s = time.perf_counter() - t0
+    metrics["body_weight_n"] = rigid[0].body_weight_n
+    metrics["knee_strength_factor"] = factor
+    tables["calibration (og3-og4 only)"] = calib
+    by_mode = {"rigid": rigid}
+    times = {"rigid": rigid_s}
+
+    # ---------------------------------------------------------------- deformable
+    modes_run = ["rigid"]
+    if deformable_available():
+        t0 = time.perf_counter()
+        nfr = int(ctx.options.get("deformable_frames", 3 if ctx.quick else 6))
+        try:
+            # probe on the first and last frame of one trial: does the result carry tf_*?
+            probe = trial_inputs(su, names[0], "deformable", quick=True, frames=2)
+            tp = time.perf_counter()
+            predict(su, probe, knee_strength=factor)
+            per_frame = (time.perf_counter() - tp) / max(probe.kin.n, 1)
+            notes.append(f"deformable probe: {probe.kin.n} frames, {per_frame:.2f} s a frame")
+            dtr = []
+            for n in names:
+                inp = trial_inputs(su, n, "deformable", quick=ctx.quick, frames=nfr)
+                dtr.append(predict(su, inp, knee_strength=factor))
+            by_mode["deformable"] = dtr
+            modes_run.append("deformable")
+            times["deformable"] = time.perf_counter() - t0
+            notes.append(f"deformable: {nfr} frames a trial solved (evenly over the cycle; option "
+                         "deformable_frames), interpolated to 101 points; knee-muscle strength "
+                         f"factor {factor:g} from the rigid calibration")
+        except (ReadySimError, ValueError, RuntimeError, np.linalg.LinAlgError) as e:
+            notes.append(f"deformable mode offered but did not run: {type(e).__name__}: {str(e)[:300]}")
+    else:
+        notes.append("deformable mode not available (SOSettings has no mode='deformable'): only the "
+                     "rigid reaction ran and is judged")
+    judged = "rigid"
+    if "deformable" in by_mode:
+        conv = float(np.mean([t.converged_fraction for t in by_mode["deformable"]]))
+        if conv >= MIN_CONVERGED:
+            judged = "deformable"
+        else:
+            notes.append(f"deformable ran but only {conv:.0%} of its frames converged (< "
+                         f"{MIN_CONVERGED:.0%}): reported, not judged; the rigid reaction is judged")
+    metrics["modes_run"] = ",".join(modes_run)
+    metrics["judged_mode"] = judged
+
+    for mode, trs in by_mode.items():
+        mm = _mode_metrics(trs)
+        for k, v in mm.items():
+            metrics[f"{k}_{mode}"] = v
+        metrics[f"converged_fraction_{mode}"] = float(np.mean([t.converged_fraction for t in trs]))
+        metrics[f"wall_s_{mode}"] = times[mode]
+        tables[f"per trial ({mode})"] = _trial_rows(trs, mode)
+        tables[f"curves every 5 % ({mode})"] = _curve_rows(trs, mode)
+    for k, v in _mode_metrics(by_mode[judged]).items():
+        metrics[k] = v
+    metrics.update(_baseline(rigid))
+    held = [t for t in rigid if t.name in HELD_OUT]
+    if held:
+        metrics.update(_baseline(held, "_og56"))
+    metrics["wall_s"] = time.perf_counter() - t_start
+    metrics["cpu_s"] = time.process_time() - c_start
+
+    thresholds = {}
+    if "total_rmse_bw_og56" in metrics:
+        thresholds["total_rmse_bw_og56"] = ("<", float(metrics["baseline_grf_fit_total_rmse_bw"]))
+        thresholds["medial_rmse_bw_og56"] = ("<", float(metrics["baseline_grf_fit_medial_rmse_bw"]))
+    notes += [
+        f"trials {', '.join(names)}; calibration (knee-muscle strength factor, grid "
+        f"{list(STRENGTH_FACTORS)}) on {', '.join(CALIBRATION)} only"
+        + (" (skipped in quick mode: factor 1)" if ctx.quick else f": chose {factor:g}"),
+        f"judged mode: {judged}; metrics without a suffix are the judged mode's, _rigid/_deformable "
+        "each mode's; _og56 over the held-out trials og5, og6",
+        "RMSE and R^2 pooled over the trials' 101 points, in body weights (model mass x g); peak "
+        "errors: mean |predicted - measured| of the total force's maxima over 0-35 % and 35-65 %",
+        "baseline: F = a + b GRF_y(right foot), least squares to the measured force itself over all "
+        "trials run (its _og56 variant over og5-og6 only); it is fitted, so it sees the answer",
+        "rigid: IK with knee flexion and adduction from the markers, the other 10 secondary "
+        "coordinates quadratic functions of flexion (passive equilibrium under gravity), 6 Hz filter, SO (stress, p = 2), joint reaction along the tibial "
+        "axis = ID load across the knee - muscles crossing it - patellar tendon (carrying the "
+        "quadriceps' extension moment); medial/lateral by moment balance about the femoral "
+        "condyles' most distal points (Winby 2009)",
+        *ANCHORS,
+    ]
+    return CheckResult(metrics=metrics, thresholds=thresholds, notes=notes, tables=tables)
+
+
+def cli_etibia_args(parser: Any) -> None:  # pragma: no cover - wiring helper for the lead
+    """No extra CLI arguments: `readysim-mj validate so-etibia --model DM [--quick] [--option
+    package=DIR] [--option deformable_step=N]`."""
+    return None
