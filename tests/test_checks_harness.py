@@ -83,12 +83,11 @@ def test_cli_inspect_missing_file(tmp_path, capsys):
 
 
 def test_cli_demo_runs(tmp_path, capsys):
-    import csv
+    import json
 
     assert main(["demo", "-o", str(tmp_path / "demo")]) == 0
     out = capsys.readouterr().out
-    assert "marker IK" in out and "100/100 frames converged" in out
-    rows = list(csv.DictReader(open(tmp_path / "demo" / "knee_sweep.csv")))
-    assert len(rows) == 5
-    assert all(float(r["tf_medial_bw"]) > 0 and float(r["tf_lateral_bw"]) > 0 for r in rows)  # both compartments load
-    assert (tmp_path / "demo" / "squat_ik.mot").is_file()
+    s = json.loads((tmp_path / "demo" / "demo_summary.json").read_text())
+    assert s["marker_rmse_mm"] < 10.0 and s["so_converged_fraction"] == 1.0
+    assert s["report"] in out and s["recording"] in out
+    assert (tmp_path / "demo" / "run" / "report.md").is_file()

@@ -255,6 +255,20 @@ def test_config_without_trial_refused():
         parse_config({"model": {"source": "default"}}, "x.toml")
 
 
+
+def test_config_knee_table_only_with_settled_mode(tmp_path):
+    (tmp_path / "knee.npz").write_bytes(b"x")
+    doc = {"model": {"source": "default"}, "trial": [{"markers": "knee.npz"}],
+           "ik": {"knee": "settled", "knee_table": "knee.npz"}}
+    cfg = parse_config(doc, tmp_path / "c.toml")
+    assert cfg.ik.knee_table == tmp_path / "knee.npz"
+    doc["ik"]["knee"] = "model"
+    with pytest.raises(FormatError, match="ik.knee_table.*expected ik.knee = 'settled'"):
+        parse_config(doc, tmp_path / "c.toml")
+    doc["ik"] = {"knee": "settled", "knee_table": "absent.npz"}
+    with pytest.raises(MissingFileError, match="ik.knee_table"):
+        parse_config(doc, tmp_path / "c.toml")
+
 def test_deformable_mode_raises_clearly_before_any_work(tmp_path):
     p = _write(tmp_path, _config_text(extra="").replace('cutoff_hz = 6.0', 'cutoff_hz = 6.0\nmode = "deformable"'))
     with pytest.raises(ReadySimError, match="deformable.*not available yet"):

@@ -148,6 +148,10 @@ def test_record_read_back_entities_and_transforms(package, tmp_path):
     world = (verts @ Rb.T) + d.xpos[m.body("thigh").id]
     mv = m.mesh_vert[m.mesh_vertadr[0]: m.mesh_vertadr[0] + m.mesh_vertnum[0]] @ R.T + d.geom_xpos[g]
     np.testing.assert_allclose(world, mv, atol=1e-6)
+    faces = np.array(mesh["Mesh3D:triangle_indices"], int).reshape(-1, 3)
+    np.testing.assert_array_equal(faces, m.mesh_face[m.mesh_faceadr[0]: m.mesh_faceadr[0] + m.mesh_facenum[0]])
+    # the 3D views carry the default marker / strip styles (entities log none of their own)
+    assert "Points3D:colors" not in got["/world/markers/model/T1"].static
     # marker S1 missing in frame 3: no experimental point and no error segment then
     te, pe = got["/world/markers/experimental/S1"].temporal["Points3D:positions"]
     assert [len(p) for p in pe].count(0) + (N - len(pe)) == 1

@@ -34,6 +34,8 @@ Layout (every path relative to the config file; lengths m, mass kg, time s)::
 
     [ik]
     knee = "model"               # knee mode: "model" (the model's own coordinates, all fitted)
+    knee_table = "knee.npz"      # knee = "settled" only: a SettledTable (readysim_mj.ik.knee_modes)
+                                 # of the secondary coordinates over flexion, instead of computing one
     setup = "Setup_IK.xml"       # optional: OpenSim IK setup (weights, coordinate tasks)
     accuracy = 1e-5
     executor = "serial"          # "serial" | "process" | "dask" | "dask://HOST:PORT"
@@ -156,7 +158,8 @@ class TrialConfig:
 
 @dataclass(frozen=True)
 class IKConfig:
-    """knee mode, marker weights (override), OpenSim IK setup, accuracy, executor, workers."""
+    """knee mode, marker weights (override), OpenSim IK setup, accuracy, executor, workers;
+    knee_table: a saved SettledTable for knee = 'settled' (None: computed from the model)."""
 
     knee: str = "model"
     weights: dict[str, float] = field(default_factory=dict)
@@ -165,6 +168,7 @@ class IKConfig:
     max_iterations: int = 100
     executor: str = "serial"
     workers: int = 1
+    knee_table: Path | None = None
 
 
 @dataclass(frozen=True)
@@ -452,7 +456,11 @@ def _ik(r: _Reader) -> IKConfig:
     c = IKConfig(knee=r.string("knee", "model", KNEE_MODES) or "model", weights=weights,
                  setup=r.file("setup"),
                  accuracy=float(r.number("accuracy", 1e-5, lo=0.0, lo_open=True) or 1e-5),
-                 max_iterations=r.integer("max_iterations", 100), executor=ex, workers=workers)
+                 max_iterations=r.integer("max_iterations", 100), executor=ex, workers=workers,
+                 knee_table=r.file("knee_table"))
+    if c.knee_table is not None and c.knee != "settled":
+        raise FormatError(f"ik.knee_table is given but ik.knee = {c.knee!r}; expected ik.knee = 'settled'",
+                          r.path, element="ik.knee_table")
     r.done()
     return c
 

@@ -6,7 +6,8 @@ right-side body carries load; every axis labelled with its unit, every curve in 
 - ``NAME_joint_angles.png``: hip, knee and ankle flexion and the secondary knee coordinates
   (deg; translations mm);
 - ``NAME_muscle_forces.png``: the most loaded muscles (N);
-- ``NAME_contact_forces.png``: articular contact force per pair (BW), with the vertical GRF (BW);
+- ``NAME_contact_forces.png``: articular contact force per pair (BW), with the vertical
+  component of each external load (BW);
 - ``NAME_ligament_forces.png``: the most loaded ligament bundles (N);
 - ``NAME_marker_errors.png``: RMS and maximum marker error per frame (mm), and each marker's
   RMS error over the trial (mm).
@@ -138,7 +139,8 @@ def _contact_forces(plt: Any, tr: Any, stance: Any, path: Path) -> None:
         axes[1].plot(loads.time, loads.force[:, k, 1] / bw, label=f"{loads.names[k]} ({loads.bodies[k]})")
     if loads is None or loads.k == 0:
         _empty(axes[1], "no force plates")
-    _axes_time(axes[1], stance, "vertical GRF (BW)", "ground reaction forces (vertical)")
+    _axes_time(axes[1], stance, "vertical force (BW)", "external loads, vertical component "
+               "(force plates; the body each acts on in brackets)")
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)

@@ -417,7 +417,12 @@ def _ik_package(cfg: PipelineConfig, pkg: Any, tdir: Path) -> tuple[Any, Path | 
     except ImportError:
         raise ReadySimError(f"ik.knee = {cfg.ik.knee!r} needs readysim_mj.ik.knee_modes, absent from this "
                             "build; expected ik.knee = 'model'", cfg.path, element="ik.knee") from None
-    variant = knee_mode_package(pkg, cfg.ik.knee)
+    settled = None
+    if cfg.ik.knee_table is not None:
+        from readysim_mj.ik.knee_modes import SettledTable
+
+        settled = SettledTable.load(cfg.ik.knee_table)
+    variant = knee_mode_package(pkg, cfg.ik.knee, settled=settled)
     meta_path = tdir / f"ik_meta_{cfg.ik.knee}.json"
     from readysim_mj.mjcf.package import _json_default
 
@@ -757,7 +762,7 @@ def _run_trial(cfg: PipelineConfig, pkg: Any, pkg_key: str, tc: TrialConfig, out
     trial = read_trc(tc.markers)
 
     # IK
-    ik_key = _key("ik", cfg.ik, tc.time_range, pkg_key, files=[tc.markers, cfg.ik.setup])
+    ik_key = _key("ik", cfg.ik, tc.time_range, pkg_key, files=[tc.markers, cfg.ik.setup, cfg.ik.knee_table])
     ik_npz = tdir / f"{tc.name}_ik.npz"
     t0 = time.perf_counter()
     if resume and state.fresh(f"ik/{tc.name}", ik_key, [ik_npz]):

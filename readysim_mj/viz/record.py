@@ -16,8 +16,8 @@ Entity paths (one scheme, used by every stage; ``<x>`` is a name escaped with
 ``/world/muscles/<name>``              ``LineStrips3D`` through the tendon's path points (sites and
                                        wrap tangent points, MuJoCo ``wrap_xpos``); colour blue ->
                                        red with activation, radius grows with force
-``/world/ligaments/<name>``            ``LineStrips3D`` along the ligament; colour by force
-                                       (by strain when no force is given), slack ones dimmed grey
+``/world/ligaments/<name>``            ``LineStrips3D`` along the ligament; colour yellow -> red by
+                                       force (by strain when no force is given), slack ones grey
 ``/world/contact/<pair>/points``       ``Points3D``: the contact points of the pair
 ``/world/contact/<pair>/force``        ``Arrows3D`` at the COP, ``ARROW_M_PER_N`` m per N
 ``/world/contact/<pair>/cop``          ``Points3D``: the centre of pressure
@@ -42,6 +42,7 @@ meshes), never one log call per frame or per entity. Rerun stores positions as f
 from __future__ import annotations
 
 import functools
+import gc
 import uuid
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -70,6 +71,13 @@ TIMELINE = "time"
 ARROW_M_PER_N = 5e-4  # arrow length per newton (1000 N -> 0.5 m)
 ERROR_RED_MM = 40.0  # marker error shown fully red
 KNEE_BODY_PREFIXES = ("femur", "tibia", "patella")
+# Styles the 3D views supply as defaults (so the many marker, muscle and ligament entities
+# carry no style column of their own: each Arrow column costs rerun's encoder time)
+DEFAULT_POINT_RGB = (240, 240, 240)  # model markers
+DEFAULT_POINT_RADIUS_M = 0.008  # markers
+DEFAULT_STRIP_RGB = (200, 60, 60)  # muscles without activations
+DEFAULT_STRIP_RADIUS_M = 0.003  # marker error segments, ligaments, muscles without forces
+MUSCLE_RGB = DEFAULT_STRIP_RGB
 
 
 def entity(*parts: str) -> str:
@@ -214,11 +222,12 @@ def compute_kinematics(model, qpos: np.ndarray, tendons: Sequence[int] = ()) -> 
     site = np.empty((n, model.nsite, 3))
     tlen = np.zeros((n, model.ntendon))
     tendons = np.asarray([int(t) for t in tendons], int)
-    nrow = data.wrap_xpos.size // 3
-    wx = np.empty((n, nrow, 3)) if tendons.size else None
-    wobj = np.empty((n, nrow), int) if tendons.size else None
-    adr = np.empty((n, model.ntendon), int)
-    num = np.empty((n, model.ntendon), int)
+    nt = tendons.size
+    kcount = np.zeros((n, nt), np.int64)
+    frame_pts: list[np.ndarray] = []
+    frame_obj: list[np.ndarray] = []
+    wxv = data.wrap_xpos.reshape(-1, 3)
+    wov = data.wrap_obj.reshape(-1)
     for f in range(n):
         data.qpos[:] = qpos[f]
         mujoco.mj_kinematics(model, data)
@@ -226,27 +235,30 @@ def compute_kinematics(model, qpos: np.ndarray, tendons: Sequence[int] = ()) -> 
             # lengths and wrap points need only the kinematics (mj_comPos feeds ten_J, unused here)
             mujoco.mj_tendon(model, data)
             tlen[f] = data.ten_length
-            adr[f] = data.ten_wrapadr
-            num[f] = data.ten_wrapnum
         xpos[f] = data.xpos
         xquat[f] = data.xquat
         site[f] = data.site_xpos
-        if wx is not None:
-            used = int(adr[f, -1] + num[f, -1])  # rows past the last tendon's are unused this frame
-            wx[f, :used] = data.wrap_xpos.reshape(-1, 3)[:used]
-            wobj[f, :used] = data.wrap_obj.reshape(-1)[:used]
+        if nt:  # copy only the requested tendons' rows of wrap_xpos
+            a = data.ten_wrapadr[tendons]
+            k = data.ten_wrapnum[tendons]
+            idx = np.repeat(a - (np.cumsum(k) - k), k) + np.arange(int(k.sum()))
+            frame_pts.append(wxv[idx])
+            frame_obj.append(wov[idx])
+            kcount[f] = k
     paths = []
-    if tendons.size:  # all requested tendons at once: segment g = (tendon g // n, frame g % n)
-        m = num[:, tendons].T.reshape(-1)
-        seg = np.repeat(np.arange(m.size), m)
-        start = np.repeat(np.cumsum(m) - m, m)
-        row = np.repeat(adr[:, tendons].T.reshape(-1), m) + (np.arange(int(m.sum())) - start)
-        frame = seg % n
-        keep = wobj[frame, row] != -2  # pulleys separate branches; they are not points
-        counts = np.bincount(seg[keep], minlength=m.size).astype(np.int64).reshape(tendons.size, n)
-        pts = wx[frame[keep], row[keep]]
+    if nt:  # point p belongs to (frame fi[p], tendon ti[p]); regroup tendon-major, frames in order
+        pts = np.concatenate(frame_pts) if frame_pts else np.zeros((0, 3))
+        obj = np.concatenate(frame_obj) if frame_obj else np.zeros(0, int)
+        per = kcount.reshape(-1)
+        ti = np.repeat(np.tile(np.arange(nt), n), per)
+        fi = np.repeat(np.repeat(np.arange(n), nt), per)
+        keep = obj != -2  # pulleys separate branches; they are not points
+        ti, fi, pts = ti[keep], fi[keep], pts[keep]
+        order = np.argsort(ti, kind="stable")
+        pts = pts[order]
+        counts = np.bincount(ti * n + fi, minlength=nt * n).astype(np.int64).reshape(nt, n)
         ends = np.concatenate([[0], np.cumsum(counts.sum(axis=1))])
-        paths = [(counts[i], pts[ends[i] : ends[i + 1]]) for i in range(tendons.size)]
+        paths = [(counts[i], pts[ends[i] : ends[i + 1]]) for i in range(nt)]
     return Kinematics(xpos=xpos, xquat=xquat, site_xpos=site, ten_length=tlen, paths=tuple(paths))
 
 
@@ -375,7 +387,7 @@ class _Sink:
 
         for comp, data in components.items():
             flat = _values(archetype, comp, data)
-            arr = pa.ListArray.from_arrays(pa.array([0, len(flat)], pa.int32()), flat)
+            arr = pa.ListArray.from_arrays(pa.array(np.array([0, len(flat)], np.int32)), flat)
             self.static.append((self._field(ent, archetype, comp, arr), arr))
 
     def columns(self, ent: str, archetype: str, lengths: np.ndarray | None, **components: Any) -> None:
@@ -424,12 +436,20 @@ def _rgb_u32(color) -> np.ndarray:
     return np.array([(int(color[0]) << 24) | (int(color[1]) << 16) | (int(color[2]) << 8) | 255], np.uint32)
 
 
-def _send_points(rec: _Sink, path: str, times: np.ndarray, xyz: np.ndarray, color, radius: float) -> None:
-    """One point per frame, none where ``xyz`` is NaN."""
+def _send_points(rec: _Sink, path: str, times: np.ndarray, xyz: np.ndarray, color=None,
+                 radius: float | None = None) -> None:
+    """One point per frame, none where ``xyz`` is NaN; colour / radius None: the views'
+    defaults (:data:`DEFAULT_POINT_RGB`, :data:`DEFAULT_POINT_RADIUS_M`), no column logged."""
     ok = np.all(np.isfinite(xyz), axis=1)
     if not ok.any():
         return
-    rec.log_static(path, "Points3D", colors=_rgb_u32(color), radii=np.array([radius], np.float32))
+    style: dict[str, Any] = {}
+    if color is not None:
+        style["colors"] = _rgb_u32(color)
+    if radius is not None:
+        style["radii"] = np.array([radius], np.float32)
+    if style:
+        rec.log_static(path, "Points3D", **style)
     rec.columns(path, "Points3D", ok.astype(np.int32), positions=xyz[ok])
 
 
@@ -441,10 +461,34 @@ def _pa_colors(rgb: np.ndarray):
     return pa.array((c[:, 0] << 24) | (c[:, 1] << 16) | (c[:, 2] << 8) | np.uint32(255), pa.uint32())
 
 
-def _send_strips(rec: _Sink, path: str, times, counts: np.ndarray, points: np.ndarray, colors: np.ndarray,
-                 radii: np.ndarray) -> None:
+def _styles(archetype: str, ok: np.ndarray, colors: np.ndarray | None, radii: np.ndarray | None) -> tuple[dict, dict]:
+    """(static, temporal) style components of the rows ``ok``: a colour or radius that is
+    the same on every row is logged once, static, instead of as a column; None: none (the
+    views' default)."""
+    import pyarrow as pa
+
+    static: dict[str, Any] = {}
+    temporal: dict[str, Any] = {}
+    if colors is not None:
+        c = np.asarray(colors)[ok]
+        if np.all(c == c[:1]):
+            static["colors"] = _pa_colors(c[:1])
+        else:
+            temporal["colors"] = _pa_colors(c)
+    if radii is not None:
+        r = np.asarray(radii, np.float32)[ok]
+        if np.all(r == r[:1]):
+            static["radii"] = pa.array(r[:1], pa.float32())
+        else:
+            temporal["radii"] = pa.array(r, pa.float32())
+    return static, temporal
+
+
+def _send_strips(rec: _Sink, path: str, times, counts: np.ndarray, points: np.ndarray,
+                 colors: np.ndarray | None, radii: np.ndarray | None) -> None:
     """One strip per frame (``counts[f]`` points of ``points``); frames with fewer than two
-    finite points get none. Arrow arrays are built directly (no per-frame Python objects)."""
+    finite points get none. Arrow arrays are built directly (no per-frame Python objects);
+    a colour or radius constant over the frames is logged once, static."""
     import pyarrow as pa
 
     counts = np.asarray(counts, np.int64)
@@ -459,9 +503,87 @@ def _send_strips(rec: _Sink, path: str, times, counts: np.ndarray, points: np.nd
     dtype = _schema("LineStrips3D")["strips"][1]
     values = pa.FixedSizeListArray.from_arrays(pa.array(pts[sel].reshape(-1), pa.float32()), type=dtype.value_type)
     strips = pa.ListArray.from_arrays(pa.array(offsets), values, type=dtype)
-    rec.columns(path, "LineStrips3D", ok.astype(np.int32), strips=strips,
-                colors=_pa_colors(np.asarray(colors)[ok]),
-                radii=pa.array(np.asarray(radii, np.float32)[ok], pa.float32()))
+    static, temporal = _styles("LineStrips3D", ok, colors, radii)
+    if static:
+        rec.log_static(path, "LineStrips3D", **static)
+    rec.columns(path, "LineStrips3D", ok.astype(np.int32), strips=strips, **temporal)
+
+
+def _pack_rgb(rgb: np.ndarray) -> np.ndarray:
+    """(..., 3) uint8 colours as packed RGBA uint32 (alpha 255)."""
+    c = np.asarray(rgb, np.uint32)
+    return (c[..., 0] << 24) | (c[..., 1] << 16) | (c[..., 2] << 8) | np.uint32(255)
+
+
+def _send_strip_set(rec: _Sink, names: Sequence[str], paths: Sequence[tuple[np.ndarray, np.ndarray]],
+                    colors: np.ndarray | None, radii: np.ndarray | None) -> None:
+    """The strips of many entities at once: entity i has ``paths[i]`` = (counts (n,), points),
+    colours ``colors[i]`` (n, 3) uint8 and radii ``radii[i]`` (n,) m (None: the views'
+    defaults). Points, colours and radii of all entities become one Arrow array each; an
+    entity whose every frame has a finite strip gets zero-copy slices of them (others go
+    through :func:`_send_strips`); a style constant over the frames is logged once, static."""
+    import pyarrow as pa
+
+    if not names:
+        return
+    dtype = _schema("LineStrips3D")["strips"][1]
+    counts = np.stack([np.asarray(c, np.int64) for c, _ in paths])  # (L, n)
+    L, n = counts.shape
+    pts = np.concatenate([np.asarray(p, np.float32).reshape(-1, 3) for _, p in paths])
+    seg = np.repeat(np.arange(L * n), counts.reshape(-1))
+    bad = np.bincount(seg[~np.isfinite(pts).all(axis=1)], minlength=L * n).reshape(L, n)
+    ok = (counts >= 2) & (bad == 0)
+    start = np.concatenate([[0], np.cumsum(counts.sum(axis=1))])
+    values = pa.FixedSizeListArray.from_arrays(pa.array(pts.reshape(-1)), type=dtype.value_type)
+    packed = all_colors = rad = all_radii = None
+    if colors is not None:
+        packed = np.ascontiguousarray(_pack_rgb(colors).reshape(L, n))
+        all_colors = pa.array(packed.reshape(-1), pa.uint32())
+    if radii is not None:
+        rad = np.ascontiguousarray(np.broadcast_to(np.asarray(radii, np.float32), (L, n)))
+        all_radii = pa.array(rad.reshape(-1), pa.float32())
+    for i, name in enumerate(names):
+        if not ok[i].all():
+            if ok[i].any():
+                _send_strips(rec, name, None, counts[i], pts[start[i] : start[i + 1]],
+                             None if colors is None else np.asarray(colors[i]), None if rad is None else rad[i])
+            continue
+        offsets = np.zeros(n + 1, np.int32)  # a new array each time: pa.array keeps a view of it
+        np.cumsum(counts[i], out=offsets[1:])
+        strips = pa.ListArray.from_arrays(pa.array(offsets), values.slice(int(start[i]), int(start[i + 1] - start[i])),
+                                          type=dtype)
+        static: dict[str, Any] = {}
+        temporal: dict[str, Any] = {}
+        for comp, arr, full in (("colors", packed, all_colors), ("radii", rad, all_radii)):
+            if arr is None:
+                continue
+            if np.all(arr[i] == arr[i, 0]):
+                static[comp] = full.slice(i * n, 1)
+            else:
+                temporal[comp] = full.slice(i * n, n)
+        if static:
+            rec.log_static(name, "LineStrips3D", **static)
+        rec.columns(name, "LineStrips3D", None, strips=strips, **temporal)
+
+
+def _send_segments(rec: _Sink, path: str, a: np.ndarray, b: np.ndarray, colors: np.ndarray) -> None:
+    """One two-point strip a[f] -> b[f] per frame where both ends are finite."""
+    import pyarrow as pa
+
+    ok = np.isfinite(a).all(axis=1) & np.isfinite(b).all(axis=1)
+    k = int(ok.sum())
+    if k == 0:
+        return
+    pts = np.empty((k, 2, 3), np.float32)
+    pts[:, 0] = a[ok]
+    pts[:, 1] = b[ok]
+    dtype = _schema("LineStrips3D")["strips"][1]
+    values = pa.FixedSizeListArray.from_arrays(pa.array(pts.reshape(-1)), type=dtype.value_type)
+    strips = pa.ListArray.from_arrays(pa.array(np.arange(0, 2 * k + 1, 2, dtype=np.int32)), values, type=dtype)
+    static, temporal = _styles("LineStrips3D", ok, colors, None)
+    if static:
+        rec.log_static(path, "LineStrips3D", **static)
+    rec.columns(path, "LineStrips3D", ok.astype(np.int32), strips=strips, **temporal)
 
 
 def _send_arrows(rec: _Sink, path: str, times, origin: np.ndarray, force: np.ndarray, color) -> None:
@@ -475,15 +597,23 @@ def _send_arrows(rec: _Sink, path: str, times, origin: np.ndarray, force: np.nda
 # ----------------------------------------------------------------------------- blueprint
 
 
-def blueprint(knee_contents: Sequence[str] = (), plot_groups: Sequence[str] = ()) -> Any:
+def blueprint(knee_contents: Sequence[str] = (), plot_groups: Sequence[str] = (),
+              mesh_rgba: Sequence[int] | None = None) -> Any:
     """The default layout: the 3D scene beside the time series, and a knee close-up below the
-    scene when ``knee_contents`` (entity expressions) is not empty."""
+    scene when ``knee_contents`` (entity expressions) is not empty. Both 3D views default
+    points and strips to DEFAULT_POINT_* / DEFAULT_STRIP_* (entities without a style of
+    their own), and meshes to the colour ``mesh_rgba`` (0-255) when given."""
+    import rerun as rr
     import rerun.blueprint as rrb
 
-    scene = rrb.Spatial3DView(origin="/world", name="scene")
+    defaults = [rr.Points3D.from_fields(colors=[DEFAULT_POINT_RGB], radii=[DEFAULT_POINT_RADIUS_M]),
+                rr.LineStrips3D.from_fields(colors=[DEFAULT_STRIP_RGB], radii=[DEFAULT_STRIP_RADIUS_M])]
+    if mesh_rgba is not None:
+        defaults.append(rr.Mesh3D.from_fields(albedo_factor=[tuple(int(x) for x in mesh_rgba)]))
+    scene = rrb.Spatial3DView(origin="/world", name="scene", defaults=defaults)
     left: Any = scene
     if knee_contents:
-        knee = rrb.Spatial3DView(origin="/world", contents=list(knee_contents), name="knee")
+        knee = rrb.Spatial3DView(origin="/world", contents=list(knee_contents), name="knee", defaults=defaults)
         left = rrb.Vertical(scene, knee, row_shares=[2, 1])
     groups = list(plot_groups) or ["joint_angles"]
     plots = [rrb.TimeSeriesView(origin=f"/plots/{g}", name=g) for g in groups]
@@ -521,7 +651,19 @@ def _mesh_geoms(package, contact_geoms: bool) -> list[tuple[int, str]]:
     return out
 
 
-def _log_meshes(rec: _Sink, package, contact_geoms: bool) -> None:
+def _mesh_colour(package, contact_geoms: bool) -> tuple[int, ...] | None:
+    """The most common RGBA (0-255) of the drawn mesh geoms (the views' default mesh colour)."""
+    from collections import Counter
+
+    model = package.model
+    c = Counter(tuple(int(x) for x in (np.asarray(model.geom_rgba[g]) * 255).round())
+                for g, _ in _mesh_geoms(package, contact_geoms))
+    return c.most_common(1)[0][0] if c else None
+
+
+def _log_meshes(rec: _Sink, package, contact_geoms: bool, default_rgba: Sequence[int] | None = None) -> None:
+    """Each mesh geom once, static: vertices in the body frame (geom pose baked in, float32)
+    and MuJoCo's faces (no copy); its colour only when it differs from ``default_rgba``."""
     import mujoco
 
     model = package.model
@@ -534,13 +676,17 @@ def _log_meshes(rec: _Sink, package, contact_geoms: bool) -> None:
         fa, fn = int(model.mesh_faceadr[m]), int(model.mesh_facenum[m])
         R = np.empty(9)
         mujoco.mju_quat2Mat(R, model.geom_quat[g])
-        v = model.mesh_vert[va : va + vn] @ R.reshape(3, 3).T + model.geom_pos[g]
+        v = model.mesh_vert[va : va + vn] @ R.reshape(3, 3).T.astype(np.float32)
+        v += model.geom_pos[g].astype(np.float32)
         c = (rgba * 255).round().astype(np.uint32)
+        extra = {}
+        if default_rgba is None or tuple(int(x) for x in c) != tuple(default_rgba):
+            extra["albedo_factor"] = np.array([(c[0] << 24) | (c[1] << 16) | (c[2] << 8) | c[3]], np.uint32)
         rec.log_static(
             entity("world", "bodies", body, model.geom(g).name), "Mesh3D",
             vertex_positions=v,
-            triangle_indices=model.mesh_face[fa : fa + fn],
-            albedo_factor=np.array([(c[0] << 24) | (c[1] << 16) | (c[2] << 8) | c[3]], np.uint32),
+            triangle_indices=model.mesh_face[fa : fa + fn].view(np.uint32),
+            **extra,
         )
 
 
@@ -558,6 +704,18 @@ def record(
     ``measured`` maps a contact pair name to (time (k,) s, force (k,) BW), drawn beside the
     model's contact force. Returns the path written.
     """
+    gc_was_on = gc.isenabled()
+    gc.disable()  # thousands of small Arrow objects: the cyclic collector's passes cost more than the work
+    try:
+        return _record(package, frames, path, measured=measured, application_id=application_id,
+                       contact_geoms=contact_geoms)
+    finally:
+        if gc_was_on:
+            gc.enable()
+
+
+def _record(package, frames: RecordFrames, path: str | Path, *, measured, application_id: str,
+            contact_geoms: bool) -> Path:
     import mujoco
     import rerun as rr
 
@@ -609,7 +767,8 @@ def record(
         if present:
             plot_groups.append(g)
     try:
-        rec.save(path, default_blueprint=blueprint(knee_contents, plot_groups))
+        mesh_rgba = _mesh_colour(package, contact_geoms)
+        rec.save(path, default_blueprint=blueprint(knee_contents, plot_groups, mesh_rgba))
     except Exception as e:  # rerun raises its own errors for unwritable paths
         raise ReadySimError(f"cannot write the recording: {e}", path) from None
     stream = rec
@@ -617,7 +776,7 @@ def record(
     rec = _Sink(stream, times)
 
     # bodies: meshes once, poses as one column per body
-    _log_meshes(rec, package, contact_geoms)
+    _log_meshes(rec, package, contact_geoms, mesh_rgba)
     for b in range(1, model.nbody):
         rec.columns(entity("world", "bodies", model.body(b).name), "Transform3D", None,
                     translation=kin.xpos[:, b], quaternion=kin.xquat[:, b][:, [1, 2, 3, 0]])
@@ -629,26 +788,22 @@ def record(
         if s >= 0:
             model_markers[mk["name"]] = kin.site_xpos[:, s]
     for name, xyz in model_markers.items():
-        _send_points(rec, entity("world", "markers", "model", name), times, xyz, (240, 240, 240), 0.008)
+        _send_points(rec, entity("world", "markers", "model", name), times, xyz)  # view defaults
     if frames.marker_xyz is not None:
         exp = np.asarray(frames.marker_xyz, float)
-        sq = np.zeros(n)
-        cnt = np.zeros(n)
+        nan3 = np.full((n, 3), np.nan)
+        mod = np.stack([model_markers.get(name, nan3) for name in frames.markers], axis=1)  # (n, m, 3)
+        err = np.linalg.norm(exp - mod, axis=2)  # NaN where either is missing
+        colors = _lerp_rgb(GREEN, RED, err * 1000.0 / ERROR_RED_MM)
         for j, name in enumerate(frames.markers):
-            _send_points(rec, entity("world", "markers", "experimental", name), times, exp[:, j], (250, 60, 200), 0.008)
-            mod = model_markers.get(name)
-            if mod is None:
-                continue
-            seg = np.stack([exp[:, j], mod], axis=1)
-            err = np.linalg.norm(exp[:, j] - mod, axis=1)
-            ok = np.isfinite(err)
-            sq[ok] += err[ok] ** 2
-            cnt[ok] += 1
-            colors = _lerp_rgb(GREEN, RED, err * 1000.0 / ERROR_RED_MM)
-            _send_strips(rec, entity("world", "markers", "error", name), times, np.full(n, 2), seg, colors,
-                         np.full(n, 0.003))
+            _send_points(rec, entity("world", "markers", "experimental", name), times, exp[:, j], (250, 60, 200))
+            if name in model_markers:
+                _send_segments(rec, entity("world", "markers", "error", name), exp[:, j], mod[:, j], colors[:, j])
+        ok = np.isfinite(err)
+        cnt = ok.sum(axis=1)
+        sq = np.where(ok, err, 0.0) ** 2
         with np.errstate(invalid="ignore", divide="ignore"):
-            rmse = np.where(cnt > 0, np.sqrt(sq / np.maximum(cnt, 1)) * 1000.0, np.nan)
+            rmse = np.where(cnt > 0, np.sqrt(sq.sum(axis=1) / np.maximum(cnt, 1)) * 1000.0, np.nan)
         _send_scalars(rec, "/plots/marker_rmse_mm", times, rmse)
 
     # muscles
@@ -656,13 +811,25 @@ def record(
     fmax_all = 1.0
     if frames.muscle_forces is not None and np.isfinite(frames.muscle_forces).any():
         fmax_all = max(float(np.nanmax(np.abs(frames.muscle_forces))), 1e-9)
-    for name, t in muscle_tendons.items():
-        j = act.get(name)
-        a = np.asarray(frames.activations)[:, j] if (j is not None and frames.activations is not None) else None
-        f = np.asarray(frames.muscle_forces)[:, j] if (j is not None and frames.muscle_forces is not None) else None
-        colors = _lerp_rgb(BLUE, RED, a) if a is not None else np.tile(np.array([200, 60, 60], np.uint8), (n, 1))
-        radii = 0.003 + 0.009 * np.abs(np.nan_to_num(f)) / fmax_all if f is not None else np.full(n, 0.004)
-        _send_strips(rec, entity("world", "muscles", name), times, *path_of[t], colors, radii)
+    mus = list(muscle_tendons)
+    cols = [act.get(name) for name in mus]
+    a_all = np.full((n, len(mus)), np.nan)
+    f_all = np.full((n, len(mus)), np.nan)
+    for k, j in enumerate(cols):
+        if j is not None and frames.activations is not None:
+            a_all[:, k] = np.asarray(frames.activations)[:, j]
+        if j is not None and frames.muscle_forces is not None:
+            f_all[:, k] = np.asarray(frames.muscle_forces)[:, j]
+    colors = None  # no activations: the views' default strip colour
+    if frames.activations is not None:
+        colors = _lerp_rgb(BLUE, RED, a_all).transpose(1, 0, 2)  # (M, n, 3)
+        colors[np.isnan(a_all).T] = MUSCLE_RGB
+    radii = None  # no forces: the views' default strip radius
+    if frames.muscle_forces is not None:
+        radii = np.where(np.isnan(f_all), DEFAULT_STRIP_RADIUS_M,
+                         0.003 + 0.009 * np.abs(np.nan_to_num(f_all)) / fmax_all).T
+    _send_strip_set(rec, [entity("world", "muscles", name) for name in mus],
+                    [path_of[muscle_tendons[name]] for name in mus], colors, radii)
     if frames.muscle_forces is not None:
         for j, name in enumerate(frames.muscles):
             _send_scalars(rec, entity("plots", "muscle_forces", name), times, np.asarray(frames.muscle_forces)[:, j])
@@ -671,21 +838,24 @@ def record(
     lig_index = {m: j for j, m in enumerate(frames.ligaments)}
     lf = None if frames.ligament_forces is None else np.asarray(frames.ligament_forces, float)
     lmax = max(float(np.nanmax(np.abs(lf))), 1e-9) if lf is not None and np.isfinite(lf).any() else 1.0
-    for name, t in lig_tendons.items():
+    ligs = list(lig_tendons)
+    level = np.zeros((n, len(ligs)))
+    slack = np.ones((n, len(ligs)), bool)
+    for k, name in enumerate(ligs):
         j = lig_index.get(name)
         if lf is not None and j is not None:
             force = lf[:, j]
-            slack = ~(force > 1e-6)
-            level = force / lmax
+            slack[:, k] = ~(force > 1e-6)
+            level[:, k] = force / lmax
         else:
             l0 = float(lig_meta[name].get("slack_length") or 0.0)
-            strain = kin.ten_length[:, t] / l0 - 1.0 if l0 > 0 else np.zeros(n)
-            slack = ~(strain > 0)
-            level = strain / 0.1
-        colors = _lerp_rgb(YELLOW, RED, level)
-        colors[slack] = GREY
-        radii = np.where(slack, 0.0012, 0.0025)
-        _send_strips(rec, entity("world", "ligaments", name), times, *path_of[t], colors, radii)
+            strain = kin.ten_length[:, lig_tendons[name]] / l0 - 1.0 if l0 > 0 else np.zeros(n)
+            slack[:, k] = ~(strain > 0)
+            level[:, k] = strain / 0.1
+    colors = _lerp_rgb(YELLOW, RED, level)
+    colors[slack] = GREY
+    _send_strip_set(rec, [entity("world", "ligaments", name) for name in ligs],
+                    [path_of[lig_tendons[name]] for name in ligs], colors.transpose(1, 0, 2), None)
     if lf is not None:
         for j, name in enumerate(frames.ligaments):
             _send_scalars(rec, entity("plots", "ligament_forces", name), times, lf[:, j])
