@@ -179,9 +179,6 @@ def _cmd_so(args: argparse.Namespace) -> int:
     from readysim_mj.so import inverse_dynamics, prepare_kinematics, read_loads, static_optimization
     from readysim_mj.so.problem import SOSettings, read_reserve_actuators, write_so_result
 
-    if args.mode != "rigid":
-        raise ReadySimError("--mode deformable is not available yet (the knee equilibrium stage is being built); "
-                            "use --mode rigid")
     pkg = _load_package_or_convert(Path(args.package))
     rng = (float(args.time[0]), float(args.time[1])) if args.time else None
     kin = prepare_kinematics(args.ik, pkg.meta, cutoff_hz=args.cutoff, time_range=rng, step=args.step)
@@ -189,8 +186,11 @@ def _cmd_so(args: argparse.Namespace) -> int:
     loads = read_loads(args.loads, kin.time, bodies) if args.loads else None
     idr = inverse_dynamics(pkg, kin, loads)
     reserves = read_reserve_actuators(args.reserves) if args.reserves else None
-    settings = SOSettings(cost=args.cost, exponent=args.exponent)
-    res = static_optimization(pkg, kin, idr, reserves=reserves, settings=settings)
+    settings = SOSettings(cost=args.cost, exponent=args.exponent, mode=args.mode,
+                          executor=args.executor, workers=args.workers)
+    res = static_optimization(pkg, kin, idr, reserves=reserves, settings=settings,
+                              out_dir=Path(args.out) / "so_frames" if args.mode == "deformable" else None,
+                              resume=args.resume)
     paths = write_so_result(res, Path(args.out))
     print(f"static optimization ({args.mode}) of {len(res.time)} frames: {int(np.sum(res.converged))} converged, "
           f"max torque residual {float(np.nanmax(np.abs(res.torque_residual))):.3g}")
@@ -398,6 +398,11 @@ def build_parser() -> argparse.ArgumentParser:
     po.add_argument("--cutoff", type=float, default=6.0, help="low-pass cut-off of the coordinates (Hz)")
     po.add_argument("--time", nargs=2, metavar=("START", "END"))
     po.add_argument("--step", type=int, default=1, help="keep every STEP-th frame")
+    po.add_argument("--executor", default="serial",
+                    help="deformable frames: serial, pool, dask (local cluster) or dask://HOST:PORT")
+    po.add_argument("--workers", type=int, default=None, help="pool / local Dask workers")
+    po.add_argument("--resume", action="store_true",
+                    help="deformable: continue a killed run from its per-frame checkpoints")
     po.add_argument("-o", "--out", required=True, help="output folder")
     po.set_defaults(func=_cmd_so)
 
