@@ -8,6 +8,14 @@ pf_r:   (flex, rot, tilt) = (pf_flex_r, pf_rot_r, pf_tilt_r), (tx, ty, tz).
 
 Decomposition of R = Rz(z) Rx(x) Ry(y): R[2,1] = sin x, R[2,0] = -cos x sin y,
 R[2,2] = cos x cos y, R[0,1] = -sin z cos x, R[1,1] = cos z cos x.
+
+Neither joint has offset frames in lenhart2015.osim (parent /bodyset/femur_distal_r, child
+/bodyset/tibia_proximal_r or /bodyset/patella_r directly), so the relative transform of
+the two bodies IS the joint transform. The converted MJCF realises each joint as three
+slides (parent-frame x, y, z) followed by hinges about -z, x, y of the moving frame: the
+same R and translation, so ``knee_coordinates`` of a converted model's body transforms
+returns its own coordinates (``model_knee_coordinates``; tested). Measured (dynamic-MRI)
+and predicted kinematics both go through ``knee_coordinates``.
 """
 
 from __future__ import annotations
@@ -68,9 +76,36 @@ def relative(T_parent: np.ndarray, T_child: np.ndarray) -> np.ndarray:
     return out
 
 
+KNEE_BODIES = ("femur_distal_r", "tibia_proximal_r", "patella_r")
+
+
+def check_rigid(T: np.ndarray, what: str = "transform", tol: float = 1e-4) -> None:
+    """Raise ModelError unless every T ((4, 4) or (n, 4, 4)) is a finite rigid transform:
+    R^T R = I and det R = +1 within ``tol`` (1e-4: the MRI data are orthonormal to 4e-6),
+    last row (0, 0, 0, 1)."""
+    T = np.asarray(T, float)
+    if T.shape[-2:] != (4, 4):
+        raise ModelError(f"{what}: expected 4x4 transforms, found shape {T.shape}")
+    T2 = T.reshape(-1, 4, 4)
+    if not np.all(np.isfinite(T2)):
+        bad = int(np.argmax(~np.all(np.isfinite(T2), axis=(1, 2))))
+        raise ModelError(f"{what}: non-finite values in transform {bad}")
+    R = T2[:, :3, :3]
+    orth = np.abs(np.swapaxes(R, 1, 2) @ R - np.eye(3)).max(axis=(1, 2))
+    det = np.linalg.det(R)
+    row = np.abs(T2[:, 3] - np.array([0.0, 0.0, 0.0, 1.0])).max(axis=1)
+    for name, err in (("R^T R - I", orth), ("det R - 1", np.abs(det - 1.0)), ("last row", row)):
+        if np.any(err > tol):
+            i = int(np.argmax(err))
+            raise ModelError(f"{what}: transform {i} is not rigid: |{name}| = {err[i]:.3g} "
+                             f"(expected <= {tol:g})")
+
+
 def knee_coordinates(T_femur: np.ndarray, T_tibia: np.ndarray, T_patella: np.ndarray) -> dict[str, np.ndarray]:
     """knee_r and pf_r coordinates from world transforms of femur_distal_r, tibia_proximal_r
     and patella_r (each (4, 4) or (n, 4, 4)): {name: value or (n,)} [rad, m]."""
+    for T, b in zip((T_femur, T_tibia, T_patella), KNEE_BODIES, strict=True):
+        check_rigid(T, b)
     tf = decompose_zxy(relative(T_femur, T_tibia))
     pf = decompose_zxy(relative(T_femur, T_patella))
     out = {n: tf[..., i] for i, n in enumerate(KNEE_NAMES)}
@@ -89,3 +124,10 @@ def body_transform(model, data, body: str) -> np.ndarray:
     T[:3, :3] = data.xmat[bid].reshape(3, 3)
     T[:3, 3] = data.xpos[bid]
     return T
+
+
+def model_knee_coordinates(model, data) -> dict[str, float]:
+    """``knee_coordinates`` of the converted model's femur_distal_r, tibia_proximal_r and
+    patella_r at the kinematics of ``data`` (after mj_kinematics / mj_forward)."""
+    T = [body_transform(model, data, b) for b in KNEE_BODIES]
+    return {k: float(v) for k, v in knee_coordinates(*T).items()}
