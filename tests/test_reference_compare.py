@@ -240,3 +240,20 @@ def test_validate_reference_counts_computed_only(tmp_path):
     assert r.metrics["reproduced"] >= 19
     assert r.metrics["parameters_held"] > 80
     assert r.metrics["speedup_vs_abaqus_so"] == pytest.approx(60 * 3600 / 13 / 0.040)
+
+
+def test_gait_loads_only_from_a_converged_run(tmp_path):
+    res = tmp_path / "r"
+    res.mkdir()
+    doc = {"name": "so-healthy", "kind": "validate",
+           "metrics": {"converged_fraction": 0.5, "tf_peak_bw": 3.1, "pcl_peak_n": 150.0}}
+    (res / "a.json").write_text(json.dumps(doc))
+    got = {r.record_id for r in reproduce(results_dir=res).computed}
+    assert not any(g.startswith(("ch4.", "ch6.")) for g in got)
+    doc["metrics"]["converged_fraction"] = 1.0
+    (res / "a.json").write_text(json.dumps(doc))
+    got = {r.record_id: r for r in reproduce(results_dir=res).computed}
+    assert got["ch4.S1.gait.tf_contact.peak"].ours == pytest.approx(310.0)
+    assert got["ch4.S1.gait.tf_contact.peak"].difference == pytest.approx(310.0 - 402.0)
+    assert got["ch6.subject2.gait.pcl.peak_force"].ours == pytest.approx(150.0)
+    assert "ch4.S1.gait.acl.peak_force" not in got  # no number, no record

@@ -433,7 +433,40 @@ def ch3_isometric(recs: dict[str, Record], res: ResultsFolder) -> list[Reproduct
     return out
 
 
-RESULT_EXPERIMENTS: tuple[ResultExperiment, ...] = (ch5_knee_kinematics, ch3_isometric)
+# so-healthy metric -> (records, factor to the record's unit); converged frames only
+GAIT_LOADS: dict[str, tuple[tuple[str, ...], float]] = {
+    "tf_peak_bw": (("ch4.S1.gait.tf_contact.peak", "ch4.S2.gait.tf_contact.peak"), 100.0),
+    "pf_peak_bw": (("ch4.S1.gait.pf_contact.peak", "ch4.S2.gait.pf_contact.peak",
+                    "ch6.subject1.gait.pf_contact.peak", "ch6.subject2.gait.pf_contact.peak"), 100.0),
+    "acl_peak_n": (("ch4.S1.gait.acl.peak_force", "ch4.S2.gait.acl.peak_force"), 1.0),
+    "pcl_peak_n": (("ch4.S1.gait.pcl.peak_force", "ch4.S2.gait.pcl.peak_force",
+                    "ch6.subject1.gait.pcl.peak_force", "ch6.subject2.gait.pcl.peak_force"), 1.0),
+    "mcl_peak_n": (("ch4.S1.gait.mcl.peak_force", "ch4.S2.gait.mcl.peak_force"), 1.0),
+}
+GAIT_MIN_CONVERGED = 0.98  # the so-healthy check's own bar: below it the peaks are no result
+
+
+def ch4_gait_loads(recs: dict[str, Record], res: ResultsFolder) -> list[Reproduction]:
+    """Gait stance knee loads from ``validate so-healthy`` (lenhart2015 overground_17,
+    deformable SO) against the dissertation's models S1/S2 (ch4) and subjects (ch6); only
+    when the run converged on at least 98 % of its frames."""
+    conv = res.metric("so-healthy", "converged_fraction")
+    if conv is None or conv < GAIT_MIN_CONVERGED:
+        return []
+    wall = res.metric("so-healthy", "total_wall_s") or 0.0
+    note = f"lenhart2015 overground_17 stance, deformable SO; {res.source('so-healthy')}"
+    out: list[Reproduction] = []
+    for metric, (rids, f) in GAIT_LOADS.items():
+        v = res.metric("so-healthy", metric)
+        if v is None:
+            continue
+        for rid in rids:
+            if rid in recs:
+                out.append(_rep(recs[rid], v * f, None, note, wall))
+    return out
+
+
+RESULT_EXPERIMENTS: tuple[ResultExperiment, ...] = (ch5_knee_kinematics, ch3_isometric, ch4_gait_loads)
 
 EXPERIMENTS: tuple[Experiment, ...] = (table3_1_parameters, run_experiments)
 
