@@ -300,6 +300,12 @@ def _cmd_muscles_fit(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_muscles_calibrate(args: argparse.Namespace) -> int:
+    from readysim_mj.muscles.strength import cli_muscles_calibrate
+
+    return cli_muscles_calibrate(args)
+
+
 def _cmd_gap_twin(args: argparse.Namespace) -> int:
     """Build a withheld-effect twin on a package (default: the built-in model) and diagnose it."""
     from readysim_mj.gap.attribution import diagnose
@@ -450,6 +456,20 @@ def build_parser() -> argparse.ArgumentParser:
     pmf.add_argument("-o", "--out", help="write the fitted package here (default: in place)")
     pmf.add_argument("--quick", action="store_true", help="a coarser pose grid")
     pmf.set_defaults(func=_cmd_muscles_fit)
+    pmc = mus_sub.add_parser("calibrate", help="adjust tendon slack lengths and max isometric forces to "
+                             "isometric torque curves (Anderson 2007 or a CSV), chapter 3 protocol")
+    pmc.add_argument("package", help="model package folder")
+    pmc.add_argument("--target", default="anderson",
+                     help="'anderson' (Anderson 2007, needs --sex --age --mass --height) or a CSV "
+                          "with columns flexion_deg, extension_nm, flexion_nm")
+    pmc.add_argument("--sex", default="mean", help="male, female or mean (Anderson target)")
+    pmc.add_argument("--age", default="0", help="age in years or group 0 (18-25), 1 (55-65), 2 (65+)")
+    pmc.add_argument("--mass", type=float, default=None, help="body mass [kg] (Anderson target)")
+    pmc.add_argument("--height", type=float, default=None, help="height [m] (Anderson target)")
+    pmc.add_argument("--data", default=None, help="shared data folder (default: ../shared/data)")
+    pmc.add_argument("-o", "--out", required=True, help="output package folder")
+    pmc.add_argument("--quick-fit", action="store_true", help="coarser MuJoCo actuator refit")
+    pmc.set_defaults(func=_cmd_muscles_calibrate)
 
     pg = sub.add_parser("gap", help="sim-to-real gap diagnosis")
     gap_sub = pg.add_subparsers(dest="gap_verb", metavar="GAP_VERB", required=True)
