@@ -28,7 +28,7 @@ class StaticOptimization:
     """What :func:`so` returns: the SO result (``result``: activations, muscle and reserve
     forces), the filtered ``kinematics`` it ran on, the external ``loads`` at those frames, the
     ``inverse_dynamics`` torques and the ``knee`` loads (ligament and contact forces,
-    :class:`readysim_mj.pipeline.KneeLoads`); ``mode`` 'rigid'."""
+    :class:`readysim_mj.pipeline.KneeLoads`); ``mode`` 'rigid' or 'deformable'."""
 
     result: Any
     kinematics: Any
@@ -155,8 +155,9 @@ def so(model: Any, kinematics: Any, external_loads: Any = None, *, mode: str = "
     """Static optimization of ``kinematics`` (an IKResult, a MOT path or a so.Kinematics) under
     ``external_loads`` (ExternalLoads XML path, ExternalLoadSet or None) on ``model``.
 
-    ``mode``: 'rigid' (coordinates prescribed); 'deformable' raises until the knee equilibrium
-    stage lands. ``reserves``: a ForceSet XML path (completed with a 1 N m reserve on every unlocked
+    ``mode``: 'rigid' (coordinates prescribed) or 'deformable' (the knee's secondary coordinates
+    solved in equilibrium with the activations; ligament and contact loads at the solved pose;
+    check ``result.converged`` per frame). ``reserves``: a ForceSet XML path (completed with a 1 N m reserve on every unlocked
     coordinate it leaves out), a sequence of Reserve, or None (one 1 N m coordinate reserve per
     coordinate). Returns a :class:`StaticOptimization`."""
     import mujoco
@@ -176,10 +177,8 @@ def so(model: Any, kinematics: Any, external_loads: Any = None, *, mode: str = "
         static_optimization,
     )
 
-    if mode != "rigid":
-        raise ReadySimError(f"so mode {mode!r} is not available yet: the deformable mode (secondary knee "
-                            "coordinates solved with the muscle forces) arrives with the knee equilibrium "
-                            "stage; expected mode='rigid'")
+    if mode not in ("rigid", "deformable"):
+        raise ReadySimError(f"so: mode {mode!r}; expected 'rigid' or 'deformable'")
     pkg = _package(model)
     if isinstance(kinematics, Kinematics):
         kin = kinematics
@@ -203,8 +202,15 @@ def so(model: Any, kinematics: Any, external_loads: Any = None, *, mode: str = "
     if isinstance(reserves, str | Path):
         reserves, _ = complete_reserves(pkg, read_reserve_actuators(reserves))
     idr = inverse_dynamics(pkg, kin, loads)
-    res = static_optimization(pkg, kin, idr, reserves=reserves, settings=SOSettings(cost=cost, exponent=exponent))
-    kn = _knee_loads(pkg, kin.time, pkg.coordinate_map().qpos(_full_q(pkg, kin)), show_progress=False) \
+    res = static_optimization(pkg, kin, idr, reserves=reserves,
+                              settings=SOSettings(cost=cost, exponent=exponent, mode=mode))
+    q = _full_q(pkg, kin)
+    if mode == "deformable":  # knee loads at the solved secondary pose
+        cmap = pkg.coordinate_map()
+        for j, c in enumerate(res.secondary_names):
+            if c in cmap.coordinates:
+                q[:, cmap.index(c)] = res.secondary[:, j]
+    kn = _knee_loads(pkg, kin.time, pkg.coordinate_map().qpos(q), show_progress=False) \
         if knee_loads else None
     return StaticOptimization(result=res, kinematics=kin, loads=loads, inverse_dynamics=idr, knee=kn, mode=mode)
 

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from readysim_mj.errors import FormatError, MissingFileError, ReadySimError
+from readysim_mj.errors import FormatError, MissingFileError
 from readysim_mj.pipeline import read_config, run_pipeline
 from readysim_mj.pipeline.config import parse_config
 from readysim_mj.pipeline.report import figure_names
@@ -269,11 +269,16 @@ def test_config_knee_table_only_with_settled_mode(tmp_path):
     with pytest.raises(MissingFileError, match="ik.knee_table"):
         parse_config(doc, tmp_path / "c.toml")
 
-def test_deformable_mode_raises_clearly_before_any_work(tmp_path):
+@pytest.mark.slow
+def test_deformable_mode_runs_and_flags_its_frames(tmp_path):
     p = _write(tmp_path, _config_text(extra="").replace('cutoff_hz = 6.0', 'cutoff_hz = 6.0\nmode = "deformable"'))
-    with pytest.raises(ReadySimError, match="deformable.*not available yet"):
-        run_pipeline(p)
-    assert not (tmp_path / "run" / "state.json").exists()
+    res = run_pipeline(p)
+    so = res.trials[0].so
+    assert so.mode == "deformable" and so.secondary.shape[0] == so.time.shape[0]
+    n_bad = int(np.sum(~so.converged))
+    assert n_bad == 0 or any("did not converge" in n for n in res.trials[0].notes)
+    # the knee loads are taken at the solved secondary pose, not the IK pose
+    assert np.all(np.isfinite(res.trials[0].knee.ligament_force))
 
 
 # ----------------------------------------------------------------------------- full run

@@ -80,8 +80,8 @@ def test_api_errors_are_clear(tmp_path):
 
     make_session(tmp_path)
     pkg = api.load("default")
-    with pytest.raises(ReadySimError, match="deformable.*not available yet"):
-        api.so(pkg, tmp_path / "nothing.mot", mode="deformable")
+    with pytest.raises(ReadySimError, match="mode 'floppy'; expected 'rigid' or 'deformable'"):
+        api.so(pkg, tmp_path / "nothing.mot", mode="floppy")
     with pytest.raises(ReadySimError, match="expected 'default', a package folder"):
         api.load(tmp_path / "walk.trc")
     with pytest.raises(MissingFileError):

@@ -571,6 +571,19 @@ def _run_so_stage(cfg: PipelineConfig, pkg: Any, ik: Any, tc: TrialConfig, tdir:
     kin, loads, idr = _so_inputs(cfg, pkg, ik, tc)
     idm = id_model(pkg)
     reserves = _reserves(cfg, pkg, idm.coordinates, notes)
+    if so.mode == "deformable":  # secondary knee coordinates solved with the activations
+        from readysim_mj.so import static_optimization
+
+        settings = SOSettings(cost=so.cost, exponent=so.exponent, mode="deformable",
+                              executor=so.executor, workers=so.workers)
+        print(f"{tc.name}: static optimization (deformable) of {kin.n} frames", file=sys.stderr, flush=True)
+        res = static_optimization(pkg, kin, idr, reserves=reserves, settings=settings,
+                                  out_dir=tdir / "so_frames", resume=resume)
+        n_bad = int(np.sum(~np.asarray(res.converged, bool)))
+        if n_bad:
+            notes.append(f"{tc.name}: deformable SO did not converge on {n_bad} of {kin.n} frames "
+                         "(their loads are the solver's best iterate; see so_frames.csv)")
+        return kin, loads, idr, res
     settings = SOSettings(cost=so.cost, exponent=so.exponent)
     qpos, qvel, _, J = map_state(idm, kin.q, kin.qdot, kin.qddot)
     frames = [{"qpos": qpos[i], "qvel": qvel[i], "J": J[i], "tau": idr.generalized_forces[i]} for i in range(kin.n)]
@@ -807,8 +820,13 @@ def _run_trial(cfg: PipelineConfig, pkg: Any, pkg_key: str, tc: TrialConfig, out
         knee = _load_npz(KneeLoads, kn_npz)
     else:
         state.start(f"knee/{tc.name}", kn_key)
-        qpos = pkg.coordinate_map().qpos(_full_q(pkg, kin))
-        knee = knee_loads(pkg, kin.time, qpos)
+        q_full = _full_q(pkg, kin)
+        if getattr(so, "mode", "rigid") == "deformable":  # at the solved secondary pose
+            cmap = pkg.coordinate_map()
+            for j, c in enumerate(so.secondary_names):
+                if c in cmap.coordinates:
+                    q_full[:, cmap.index(c)] = so.secondary[:, j]
+        knee = knee_loads(pkg, kin.time, pkg.coordinate_map().qpos(q_full))
         _write_knee_csv(knee, tdir / "knee_loads.csv")
         _save_npz(knee, kn_npz)
         state.done(f"knee/{tc.name}", kn_key, time.perf_counter() - t0)
@@ -839,12 +857,10 @@ def _run_trial(cfg: PipelineConfig, pkg: Any, pkg_key: str, tc: TrialConfig, out
 
 
 def check_mode(cfg: PipelineConfig) -> None:
-    """Refuse an SO mode this build cannot run (today: only 'rigid')."""
-    if cfg.so.mode != "rigid":
-        raise ReadySimError(
-            f"so.mode = {cfg.so.mode!r} is not available yet: the deformable mode (secondary knee "
-            "coordinates solved together with the muscle forces) arrives with the knee equilibrium "
-            "stage; expected so.mode = 'rigid'", cfg.path, element="so.mode")
+    """Refuse an SO mode this build cannot run before any work starts."""
+    if cfg.so.mode not in ("rigid", "deformable"):
+        raise ReadySimError(f"so.mode = {cfg.so.mode!r}; expected 'rigid' or 'deformable'",
+                            cfg.path, element="so.mode")
 
 
 def _so_inputs(cfg: PipelineConfig, pkg: Any, ik: Any, tc: TrialConfig) -> tuple[Any, Any, Any]:
