@@ -22,7 +22,7 @@ scaled = scale(pkg, "static.trc", mass=19.4,   # kg; the default model is a pelv
                pairs={"pelvis": [("RASI", "LASI")], "femur_r": [("RTRO", "RKNE")],
                       "tibia_r": [("RKNE", "RANK")]})
 kin = ik(scaled, "walk.trc")                               # joint angles, marker errors
-loads = so(scaled, kin, "walk_ext_loads.xml", mode="rigid")  # muscle, ligament, contact forces
+loads = so(scaled, kin, "walk_ext_loads.xml", mode="rigid")  # or mode="deformable"
 record(scaled, kin, loads, "run.rrd", trial="walk.trc")    # readysim-mj view run.rrd
 print(scaled.factor("femur_r"), kin.rms.mean(), loads.muscle_force.max())
 '''
