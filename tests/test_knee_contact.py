@@ -196,7 +196,7 @@ def test_piece_table_areas_and_thickness():
 def test_fit_recovers_a_known_law():
     true = cal.PairLaw((0.6, 0.9), 0.2, 0.9, 0.4, 0.5, 2.0, 0.0002)
     samples = _synthetic_samples(true)
-    law, rel = cal.fit_pair(samples, polish=False, medial=0, ncomp=2, n_starts=2)
+    law, rel = cal.fit_pair(samples, polish=False, medial=0, ncomp=2, n_starts=2, per_component=False)
     assert np.max(np.abs(rel)) < 0.01
     fc = cal.predicted_component_forces(samples, law, 2)
     share = fc[:, 0] / fc.sum(axis=1)
@@ -233,3 +233,41 @@ def test_lenhart2015_calibration_quick(shared_data, tmp_path):
     # slightly different contact points for near pairs
     assert got["force"] == pytest.approx(want, rel=1e-2)
     assert got["ncon"] > 10
+
+
+def test_sag_shifts_the_depth_and_margin():
+    """A contact whose pieces' hulls stand sag above their surfaces carries the force of the
+    depth delta + margin - sag (the MJCF pair margin is margin - sag)."""
+    law = cal.PairLaw((0.8,), 0.2, 0.9, 0.5, 0.5, 2.0, 0.0001)
+
+    def one(delta, sag):
+        smp = cal.Sample(0.0, 0.0, np.zeros(1), 1.0, np.zeros(3), np.zeros(3), np.zeros(1), np.nan,
+                         np.array([delta]), np.array([1.0]), np.zeros((1, 3)), np.zeros(1, int),
+                         np.array([1.7]), np.zeros((1, 3)), np.array([1e4]), np.array([0.004]),
+                         np.array([sag]))
+        return float(cal.predicted_forces([smp], law)[0])
+
+    assert one(0.0012, 0.0002) == pytest.approx(one(0.001, 0.0), rel=1e-12)
+    assert one(0.00005, 0.0002) == 0.0  # past the pair's (negative) margin only
+    want = cal.contact_force_law(np.array([0.0011]), 0.8 * 1e4 * 1.7, law.solimp(0.004), 1.7)[0]
+    assert one(0.001, 0.0) == pytest.approx(want, rel=1e-12)
+
+
+def test_fit_recovers_per_component_shapes():
+    """Medial and lateral plateaus with different solimp shapes and margins: the
+    per-component refit recovers both."""
+    true = cal.PairLaw((0.6, 0.9), 0.2, 0.9, 0.4, 0.5, 2.0, 0.0,
+                       ((0.2, 0.9, 0.4, 0.5, 2.0, 0.0002), (0.05, 0.95, 0.8, 0.3, 1.5, 0.0)))
+    samples = _synthetic_samples(true)
+    share_ef = np.array([s.ef_medial_share for s in samples])
+
+    def share_err(law):
+        fc = cal.predicted_component_forces(samples, law, 2)
+        return float(np.max(np.abs(fc[:, 0] / fc.sum(axis=1) - share_ef)))
+
+    law, rel = cal.fit_pair(samples, polish=False, medial=0, ncomp=2, n_starts=1)
+    assert len(law.comp_shape) == 2
+    assert share_err(law) < 0.01 and np.max(np.abs(rel)) < 0.01
+    # the common shape alone cannot: the per-component margins differ by 0.2 mm
+    common = cal.PairLaw(law.scale, law.d0, law.dw, law.width_per_h, law.mid, law.power, law.margin)
+    assert share_err(common) > 0.02

@@ -316,3 +316,56 @@ def test_default_model_settle_is_the_shared_solver():
     r = dm._residual(pkg.model, d, cmap, res.q, np.array(sec), dm.standard_load())
     np.testing.assert_allclose(r, e.residual, atol=1e-9)
     assert np.max(np.abs(r)) == pytest.approx(res.residual)
+
+
+def test_slot_model_keeps_the_residual_exact(monkeypatch):
+    """With fewer pair slots than pairs the solver evaluates on a slot model holding only the
+    near pairs (50 slots for 120 pairs); residuals equal the full model's."""
+    from readysim_mj.knee import equilibrium as eq
+
+    monkeypatch.setattr(eq, "SLOT_PAIRS", 50)
+    eq._CACHE.clear()
+    pkg = _boxes_package()
+    full = mujoco.MjData(pkg.model)
+    cmap = pkg.coordinate_map()
+    loads = Loads(external=(BodyLoad("slider", force=(3.0, 0.0, 0.0)),))
+    for x in np.linspace(-0.05, 0.05, 17):
+        for z in (-0.0003, 0.0002, 0.003):
+            q = np.array([x, z])
+            r = evaluate_residual(pkg, q, loads)
+            full.qpos[:] = cmap.qpos(q)
+            mujoco.mj_inverse(pkg.model, full)
+            ref = cmap.jacobian(q).T @ (full.qfrc_inverse - eq.load_forces(pkg.model, full, loads))
+            np.testing.assert_allclose(r, ref, rtol=1e-9, atol=1e-9)
+    ctx = next(iter(eq._CACHE.values()))
+    assert ctx.model.npair == 50 and ctx.model_full.npair == pkg.model.npair == 120
+    e = solve_secondary(pkg, {}, loads, init={"x": 0.0, "z": 0.0})
+    assert e.converged, e.reason
+    assert 0 < e.active_pairs < 50
+    eq._CACHE.clear()
+
+
+def test_slot_overflow_shrinks_the_budget_or_raises(monkeypatch):
+    """More near pairs than slots: the nearest fill the slots and the validity budget drops
+    below the first one left out; more pairs *in contact* than slots is an error."""
+    from readysim_mj.errors import SolverError
+    from readysim_mj.knee import equilibrium as eq
+
+    monkeypatch.setattr(eq, "SLOT_PAIRS", 50)
+    eq._CACHE.clear()
+    pkg = _boxes_package()
+    ctx = eq._context(pkg)
+    cull = ctx.cull
+    assert cull is not None and cull.full is not None
+    n = pkg.model.npair
+    cull.pdist = cull.margin0 + np.linspace(0.0001, 0.0012, n)  # 120 pairs within 1.2 mm
+    eq._set_active(cull, ctx.model, 0.001)
+    assert cull.n_active == 50
+    rel = cull.pdist - cull.margin0
+    assert np.all(rel[:50] <= cull.budget) and np.all(rel[50:] > cull.budget)
+    np.testing.assert_array_equal(ctx.model.pair_geom1, pkg.model.pair_geom1[:50])
+    np.testing.assert_allclose(ctx.model.pair_margin, pkg.model.pair_margin[:50])
+    cull.pdist = cull.margin0 - 0.0001 * np.ones(n)  # all touching
+    with pytest.raises(SolverError):
+        eq._set_active(cull, ctx.model, 0.001)
+    eq._CACHE.clear()

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import time
-
 import mujoco
 import numpy as np
 import pytest
@@ -270,7 +268,8 @@ def _knee_pose(flex: float, add: float, s: float) -> tuple[np.ndarray, np.ndarra
 def test_lenhart2015_tf_pair(shared_data, tmp_path):
     """Both compartments in contact at the pose where the true overlap (triangle centres of
     the tibial sheet against the femoral sheet's planes) is 0.75 mm in each; reported depth
-    within 0.3 mm of it; a few ms per mj_collision; cached rebuild fast."""
+    within 0.3 mm of it; the second build comes from the cache (collision time is measured by
+    `bench knee-equilibrium`, not asserted here)."""
     import trimesh
 
     geo = shared_data / "lenhart2015" / "Geometry"
@@ -279,14 +278,11 @@ def test_lenhart2015_tf_pair(shared_data, tmp_path):
         m = trimesh.load(geo / f"lenhart2015-R-{n}-cartilage.stl", process=False)
         m.merge_vertices()
         meshes[n] = (np.asarray(m.vertices), np.asarray(m.faces))
-    t0 = time.perf_counter()
     gf = build_contact_geometry(*meshes["femur"], "femur_cartilage", cache_dir=tmp_path)
     gt = build_contact_geometry(*meshes["tibia"], "tibia_cartilage", cache_dir=tmp_path)
-    first = time.perf_counter() - t0
-    t0 = time.perf_counter()
     gf2 = build_contact_geometry(*meshes["femur"], "femur_cartilage", cache_dir=tmp_path)
-    second = time.perf_counter() - t0
-    assert gf2.from_cache and first < 60 and second < 2.0
+    assert gf2.from_cache and not gf.from_cache
+    assert gf2.key == gf.key and np.array_equal(gf2.face_piece, gf.face_piece)
 
     # measured with the scratch reference (notes/contact): flex 0, add -0.07 deg, s 0.374 mm
     pos, quat = _knee_pose(0.0, np.radians(-0.07), 0.000374)
@@ -301,11 +297,6 @@ def test_lenhart2015_tf_pair(shared_data, tmp_path):
     model = spec.compile()
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
-    t0 = time.perf_counter()
-    for _ in range(50):
-        mujoco.mj_collision(model, data)
-    per_call = (time.perf_counter() - t0) / 50
-    assert per_call < 0.012  # 4 mm patches, 56k pairs: ~3.5-5.5 ms on the 2-core dev box; loose bound
     tid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "tibia_proximal_r")
     R = data.xmat[tid].reshape(3, 3)
     p = np.array([data.contact[i].pos for i in range(data.ncon)])
@@ -314,3 +305,24 @@ def test_lenhart2015_tf_pair(shared_data, tmp_path):
     for side in (z_tib < 0, z_tib > 0):  # medial (-Z) and lateral (+Z) plateau
         assert side.sum() >= 3
         assert abs(d[side].max() - 0.00075) < 0.0003
+
+
+def test_hull_sag_zero_on_convex_patches_and_positive_on_concave(bowl_ball):
+    """The ball's (convex) patches: hull through the vertices, sag ~0; the bowl's (concave,
+    R = 30 mm) 4 mm patches: the hull is a lid of height ~ s^2 / (8 R) over the surface,
+    averaged over the patch's vertices (between 0 and the centre's full sag)."""
+    gb, gs = bowl_ball
+    assert gs.piece_sag is not None and gb.piece_sag is not None
+    assert len(gb.piece_sag) == len(gb.pieces)
+    assert float(np.max(gs.piece_sag)) < 1e-6
+    full = 0.004**2 / (8 * R_BOWL)  # ~67 um at the centre of a 4 mm patch
+    mean = float(np.median(gb.piece_sag))
+    assert 0.1 * full < mean < 2.0 * full
+
+
+def test_hull_sag_is_cached(tmp_path):
+    v, f = _sphere_sheet(R_BOWL, inward=True, max_polar=0.5)
+    g1 = build_contact_geometry(v, f, "bowl", cache_dir=tmp_path)
+    g2 = build_contact_geometry(v, f, "bowl", cache_dir=tmp_path)
+    assert g2.from_cache
+    np.testing.assert_array_equal(g1.piece_sag, g2.piece_sag)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import tempfile
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -49,6 +48,11 @@ def knee_contact(ctx: CheckContext) -> CheckResult:
         convert_osim(osim, pkg, ConvertOptions(muscles=False, ligaments=False, visual_meshes=False,
                                                cache_dir=cache))
         res = cal.calibrate_contact(pkg, flexions_deg=flexions, levels=levels)
+        keep = ctx.options.get("keep_package")
+        if keep:  # --option keep_package=DIR: the calibrated contact-only package, for reuse
+            import shutil
+
+            shutil.copytree(res.package, Path(str(keep)), dirs_exist_ok=True)
         km = cal.open_knee(res.package, probe_margin=None)
         rows = []
         metrics: dict[str, float] = {}
@@ -64,10 +68,7 @@ def knee_contact(ctx: CheckContext) -> CheckResult:
                 got = cal.measure_static(km, pair, smp.qpos, u, med)
                 # the law on MuJoCo's contacts in the calibrated model (its own margins): checks
                 # that the MJCF pairs carry exactly the fitted per-pair parameters
-                d, w, pos, nrm, ah, ti, cj = cal.mj_contacts(km, pair, smp.qpos, u)
-                unit, h = cal.pair_unit(km, pair, ti, cj)
-                now = replace(smp, delta=d, weight=w, pos=pos, normal=nrm, ahat=ah, unit=unit, h=h,
-                              comp=km.pieces[pair["casting"]].component[cj])
+                now = cal.with_contacts(km, pair, smp, smp.qpos, u)
                 pred = float(cal.predicted_forces([now], fit.law)[0])
                 law_err = max(law_err, abs(got["force"] - pred) / max(abs(pred), 1e-9))
                 rel = got["force"] / smp.ef_force - 1.0
@@ -90,8 +91,9 @@ def knee_contact(ctx: CheckContext) -> CheckResult:
         metrics["law_vs_mujoco_rel_err_max"] = law_err
         metrics["mj_collision_ms"] = _collision_ms(km, res)
         pair_rows = [{"pair": f.name, "scale": [round(c, 4) for c in f.law.scale],
-                      "solimp_shape": [round(v, 4) for v in (f.law.d0, f.law.dw, f.law.width_per_h,
-                                                             f.law.mid, f.law.power)],
+                      "solimp_shape": [[round(v, 5) for v in sh] for sh in
+                                       (f.law.comp_shape or [(f.law.d0, f.law.dw, f.law.width_per_h,
+                                                              f.law.mid, f.law.power, f.law.margin)])],
                       "margin_mm": f.margin * 1e3, "median_stiffness": -f.solref[0], "ahat": f.ahat,
                       "fit_rel_err_max": f.force_rel_err_max}
                      for f in res.pairs]
@@ -108,7 +110,10 @@ def knee_contact(ctx: CheckContext) -> CheckResult:
             "EF: Smith 2018 / Bei & Fregly 2004 law with the model's properties; MuJoCo: one "
             "contact per overlapping prism pair (multiccd off), force from mj_inverse at qvel = qacc = 0",
             "per-pair law: S_ij = scale[comp_j] min(A_i, A_j) K_ij / h_ij ahat, solimp width "
-            "width_per_h h_ij (A: patch areas, h: summed EF layer thickness); scale per tibial compartment",
+            "width_per_h[comp_j] h_ij, margin_ij = margin[comp_j] - (sag_i + sag_j) (A: patch areas, "
+            "h: summed EF layer thickness, sag: hull height above the surface); scale, solimp shape "
+            "and margin per tibial compartment (solimp_shape rows: d0, dw, width_per_h, mid, power, "
+            "margin)",
             f"calibration wall time {res.wall_s:.1f} s",
         ],
         tables={"pairs": pair_rows, "samples": rows},

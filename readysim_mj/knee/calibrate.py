@@ -32,7 +32,15 @@ shape ``g`` (solimp) common to the pair family, so thin (stiff) and thick (soft)
 regions, and so the flexion-dependent contact location, are represented by construction.
 Fitted per contact force: the solimp shape (d0, dw, width_per_h, mid, power), a margin, and
 one scale per casting-mesh component (medial/lateral tibial plateau), on the relative total
-force error and the medial share error, evaluated in closed form.
+force error and the medial share error, evaluated in closed form; with two components the
+shape and margin are then refitted per component (``PairLaw.comp_shape``), which removes most
+of the medial-share (and so centre-of-pressure) error a common shape leaves.
+
+Depth correction: a convex piece over a concave patch (the trochlear groove) is a lid above
+the surface, so MuJoCo's depth overstates the overlap there by about the pieces' hull sags
+(``mjcf.contact.hull_sag``, stored per piece in the metadata); each MJCF pair's margin is
+``margin[comp_j] - (sag_i + sag_j)`` (negative margins get gap = -margin, as MuJoCo requires),
+so the penetration MuJoCo feeds the law is corrected pair by pair.
 
 Pose families: TF at knee_flex = theta, knee_add chosen so the EF splits the load evenly
 between the compartments at the reference force, knee_t{x,y,z} = s * (tibia Y in the femur).
@@ -55,6 +63,7 @@ from readysim_mj.errors import ModelError, SolverError
 from readysim_mj.knee import contact_ef as ef
 
 MJ_MINIMP, MJ_MAXIMP = 0.0001, 0.9999
+MARGIN_FLOOR = 0.0005  # m: the fitted margin may go this far negative (MuJoCo: margin + gap >= 0)
 PROBE_MARGIN = 0.001  # m: contacts are collected up to this gap so the margin can be fitted
 PF_RATIO = 0.75  # patellar flexion per knee flexion in the PF pose family
 FLEXIONS_DEG = (0.0, 30.0, 60.0, 90.0)
@@ -107,7 +116,9 @@ class Sample:
     on the casting body; pos (k,3); comp (k,) casting-mesh component; ahat (k,);
     normal (k,3): unit force direction on the casting body. Per contact, from its pair of
     pieces (i target, j casting): unit (k,) = min(A_i, A_j) K_ij / h_ij (N/m, the linear
-    elastic foundation's stiffness of the smaller patch) and h (k,) = h_i + h_j (m).
+    elastic foundation's stiffness of the smaller patch), h (k,) = h_i + h_j (m) and
+    sag (k,) = sag_i + sag_j (m): how far the two pieces' hulls stand above their surfaces,
+    subtracted from MuJoCo's depth (None: 0).
     """
 
     flexion: float
@@ -126,6 +137,7 @@ class Sample:
     normal: np.ndarray
     unit: np.ndarray
     h: np.ndarray
+    sag: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -136,7 +148,12 @@ class PairLaw:
     S_ij = scale[comp_j] * unit_ij * ahat and solimp (d0, dw, width_per_h * h_ij, mid,
     power), so that its quasi-static force is scale * unit * delta * d^2 / (dw^2 (1 - d))
     with d a function of delta / h_ij: an elastic foundation per patch pair, with one shape
-    and one scale per casting-mesh component fitted.
+    and one scale per casting-mesh component fitted. The MJCF pair's margin is
+    ``margin - sag_ij`` (the hull-sag depth correction), so MuJoCo's penetration past it is
+    ``delta + margin - sag_ij``.
+
+    comp_shape: optional per casting component (d0, dw, width_per_h, mid, power, margin)
+    overriding the common shape (the medial and lateral plateaus fitted apart); () for none.
     """
 
     scale: tuple[float, ...]
@@ -146,9 +163,27 @@ class PairLaw:
     mid: float
     power: float
     margin: float
+    comp_shape: tuple[tuple[float, ...], ...] = ()
 
-    def solimp(self, h: Any) -> tuple:
-        return (self.d0, self.dw, self.width_per_h * np.asarray(h, float), self.mid, self.power)
+    def shape(self, comp: Any = None) -> tuple[np.ndarray, ...]:
+        """(d0, dw, width_per_h, mid, power, margin), each an array over ``comp`` (casting
+        component per contact) or scalars without it."""
+        common = (self.d0, self.dw, self.width_per_h, self.mid, self.power, self.margin)
+        if not self.comp_shape or comp is None:
+            return tuple(np.asarray(v, float) for v in common)
+        tab = np.asarray(self.comp_shape, float)
+        c = np.minimum(np.asarray(comp, np.int64), len(tab) - 1)
+        return tuple(tab[c, k] for k in range(6))
+
+    def solimp(self, h: Any, comp: Any = None) -> tuple:
+        d0, dw, wph, mid, power, _ = self.shape(comp)
+        return (d0, dw, wph * np.asarray(h, float), mid, power)
+
+    def margins(self, comp: Any = None) -> np.ndarray:
+        return self.shape(comp)[5]
+
+    def max_margin(self) -> float:
+        return float(max([self.margin] + [c[5] for c in self.comp_shape]))
 
 
 @dataclass(frozen=True)
@@ -251,7 +286,8 @@ def open_knee(package_path: str | Path, above_max: str = "clip",
     pieces, geom_piece = {}, {}
     for n, m in mesh_meta.items():
         names = list(m.get("geoms", []))
-        pieces[n] = piece_table(meshes[n], len(names), m.get("face_piece"), m.get("piece_component"))
+        pieces[n] = piece_table(meshes[n], len(names), m.get("face_piece"), m.get("piece_component"),
+                                m.get("piece_sag"))
         for i, g in enumerate(names):
             gid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, g)
             if gid < 0:
@@ -269,15 +305,21 @@ class PieceTable:
     thickness: np.ndarray
     component: np.ndarray
     modulus: float  # K = E (1 - nu) / ((1 + nu)(1 - 2 nu)), Pa
+    sag: np.ndarray | None = None  # hull height above the surface (m), see mjcf.contact.hull_sag
 
 
 def piece_table(mesh: ef.EFMesh, n_pieces: int, face_piece: Sequence[int] | None = None,
-                piece_component: Sequence[int] | None = None) -> PieceTable:
+                piece_component: Sequence[int] | None = None,
+                piece_sag: Sequence[float] | None = None) -> PieceTable:
     """Area and area-weighted mean EF thickness of each piece, from the triangle -> piece map.
 
     Without a map (or with unmapped triangles), every piece gets the sheet's mean area and
-    thickness; without piece components, each piece takes its triangles' majority component."""
+    thickness; without piece components, each piece takes its triangles' majority component.
+    piece_sag: per piece hull sag (m) or None (0)."""
     n = max(int(n_pieces), 1)
+    sag = np.zeros(n)
+    if piece_sag is not None and len(piece_sag) == n:
+        sag = np.nan_to_num(np.asarray(piece_sag, float), nan=0.0)
     k = float(ef.layer_modulus(mesh.elastic_modulus, mesh.poissons_ratio))
     fp = None if face_piece is None else np.asarray(face_piece, np.int64)
     if fp is None or len(fp) != len(mesh.faces) or fp.min(initial=0) < 0 or fp.max(initial=0) >= n:
@@ -285,7 +327,7 @@ def piece_table(mesh: ef.EFMesh, n_pieces: int, face_piece: Sequence[int] | None
         h = np.full(n, float(np.average(mesh.thickness, weights=mesh.areas)))
         comp = np.asarray(piece_component, np.int64) if piece_component is not None and \
             len(piece_component) == n else np.zeros(n, np.int64)
-        return PieceTable(area, h, np.maximum(comp, 0), k)
+        return PieceTable(area, h, np.maximum(comp, 0), k, sag)
     area = np.bincount(fp, weights=mesh.areas, minlength=n)
     h = np.bincount(fp, weights=mesh.areas * mesh.thickness, minlength=n) / np.maximum(area, 1e-300)
     if piece_component is not None and len(piece_component) == n and min(piece_component) >= 0:
@@ -295,7 +337,7 @@ def piece_table(mesh: ef.EFMesh, n_pieces: int, face_piece: Sequence[int] | None
         votes = np.zeros((n, ncomp))
         np.add.at(votes, (fp, mesh.component), mesh.areas)
         comp = np.argmax(votes, axis=1)
-    return PieceTable(area, h, comp, k)
+    return PieceTable(area, h, comp, k, sag)
 
 
 def pair_unit(km: KneeContactModel, pair: dict[str, Any], target_piece: np.ndarray,
@@ -308,6 +350,27 @@ def pair_unit(km: KneeContactModel, pair: dict[str, Any], target_piece: np.ndarr
     h = hi + hj
     k = h / (hi / pt.modulus + hj / pc.modulus)
     return np.minimum(pt.area[ti], pc.area[cj]) * k / h, h
+
+
+def pair_sag(km: KneeContactModel, pair: dict[str, Any], target_piece: np.ndarray,
+             casting_piece: np.ndarray) -> np.ndarray:
+    """sag_i + sag_j (m) of piece pairs: MuJoCo's depth minus the surfaces' overlap, roughly."""
+    pt, pc = km.pieces[pair["target"]], km.pieces[pair["casting"]]
+    ti, cj = np.asarray(target_piece, np.int64), np.asarray(casting_piece, np.int64)
+    st = pt.sag if pt.sag is not None else np.zeros(len(pt.area))
+    sc = pc.sag if pc.sag is not None else np.zeros(len(pc.area))
+    return st[ti] + sc[cj]
+
+
+def with_contacts(km: KneeContactModel, pair: dict[str, Any], smp: Sample, qpos: np.ndarray,
+                  u: np.ndarray) -> Sample:
+    """``smp`` with MuJoCo's contacts of ``pair`` at qpos collected again (current margins)."""
+    from dataclasses import replace
+
+    d, w, pos, nrm, ah, ti, cj = mj_contacts(km, pair, qpos, u)
+    unit, h = pair_unit(km, pair, ti, cj)
+    return replace(smp, delta=d, weight=w, pos=pos, normal=nrm, ahat=ah, unit=unit, h=h,
+                   comp=km.pieces[pair["casting"]].component[cj], sag=pair_sag(km, pair, ti, cj))
 
 
 def _side(body: str) -> str:
@@ -449,7 +512,7 @@ def _sample(km, pair, fam, theta, s, add, med) -> Sample:
     comp = km.pieces[pair["casting"]].component[cj]
     unit, h = pair_unit(km, pair, ti, cj)
     return Sample(float(theta), float(s), qpos, f_ap, r.force, r.cop, -r.comp_force @ u, share,
-                  delta, w, pos, comp, ah, nrm, unit, h)
+                  delta, w, pos, comp, ah, nrm, unit, h, pair_sag(km, pair, ti, cj))
 
 
 def _solve_approach(fun: Callable[[float], float], target: float, s0: float = 0.0,
@@ -599,13 +662,16 @@ class _Stacked:
 
         self.delta, self.weight, self.ahat = cat("delta"), cat("weight"), cat("ahat")
         self.unit, self.h, self.comp = cat("unit"), cat("h"), cat("comp", np.int64)
+        self.sag = np.concatenate([np.zeros(len(s.delta)) if s.sag is None else np.asarray(s.sag, float)
+                                   for s in samples]) if samples else np.zeros(0)
         self.seg = np.repeat(np.arange(self.n), [len(s.delta) for s in samples])
 
     def contact_forces(self, law: PairLaw) -> np.ndarray:
         scale = np.asarray(law.scale, float)
         c = scale[np.minimum(self.comp, len(scale) - 1)]
         stiff = c * self.unit * self.ahat
-        return contact_force_law(self.delta + law.margin, stiff, law.solimp(self.h), self.ahat) * self.weight
+        pen = self.delta + law.margins(self.comp) - self.sag
+        return contact_force_law(pen, stiff, law.solimp(self.h, self.comp), self.ahat) * self.weight
 
     def forces(self, law: PairLaw) -> np.ndarray:
         return np.bincount(self.seg, weights=self.contact_forces(law), minlength=self.n)
@@ -624,12 +690,15 @@ def _law(x: np.ndarray, ncomp: int) -> PairLaw:
 
 
 def fit_pair(samples: Sequence[Sample], max_margin: float = PROBE_MARGIN, polish: bool = True,
-             medial: int | None = None, ncomp: int = 1, n_starts: int = 8) -> tuple[PairLaw, np.ndarray]:
+             medial: int | None = None, ncomp: int = 1, n_starts: int = 8,
+             per_component: bool = True) -> tuple[PairLaw, np.ndarray]:
     """Fit the per-pair law (a scale per casting component, the solimp shape in delta / h, a
     margin) to the EF: least squares from several starts, then a minimax polish (Nelder-Mead
     on the largest residual). Residuals: relative total force error per sample and, with
     ``medial`` (ncomp = 2), the medial share error (fraction). n_starts: how many of the 8
-    least-squares starts to try. Returns (law, relative errors)."""
+    least-squares starts to try (and, plus one, of the per-component ones). per_component (two components): then refit the shape and
+    margin of each component apart from the common fit (``PairLaw.comp_shape``), kept when it
+    lowers the largest residual. Returns (law, relative errors)."""
     from scipy.optimize import least_squares, minimize
 
     f_ef = np.array([s.ef_force for s in samples])
@@ -644,8 +713,8 @@ def fit_pair(samples: Sequence[Sample], max_margin: float = PROBE_MARGIN, polish
     lb = np.array([-30.0] * nc + [MJ_MINIMP, MJ_MINIMP, 0.02, 0.05, 1.0, 0.0])
     ub = np.array([30.0] * nc + [MJ_MAXIMP, MJ_MAXIMP, 3.0, 0.95, 6.0, max(max_margin, 1e-9)])
 
-    def res(x: np.ndarray) -> np.ndarray:
-        law = _law(np.clip(x, lb, ub), nc)
+    def res(x: Any) -> np.ndarray:
+        law = x if isinstance(x, PairLaw) else _law(np.clip(x, lb, ub), nc)
         if nc == 1:
             return stacked.forces(law) / f_ef - 1.0
         fc = stacked.comp_forces(law, 2)
@@ -678,7 +747,79 @@ def fit_pair(samples: Sequence[Sample], max_margin: float = PROBE_MARGIN, polish
         if pol.fun < best[0]:
             x = lb + np.clip(pol.x, 0, 1) * span
     law = _law(x, nc)
+    if nc == 2 and per_component:
+        lb_s = lb[nc:].copy()
+        lb_s[-1] = -MARGIN_FLOOR
+        ef_comp = np.array([np.asarray(s.ef_comp_force, float)[:2] for s in samples])
+        law = _fit_components(law, res, stacked, ef_comp / f_ef[:, None], f_ef, lb_s, ub[nc:], polish,
+                              n_starts)
     return law, stacked.forces(law) / f_ef - 1.0
+
+
+def _comp_law(y: np.ndarray, common: PairLaw) -> PairLaw:
+    shapes = []
+    for k in range(2):
+        d0, dw, wph, mid, power, mg = (float(v) for v in y[2 + 6 * k: 8 + 6 * k])
+        shapes.append((float(np.clip(d0, MJ_MINIMP, MJ_MAXIMP)), float(np.clip(dw, MJ_MINIMP, MJ_MAXIMP)),
+                       wph, mid, power, mg))
+    return PairLaw((float(np.exp(y[0])), float(np.exp(y[1]))), common.d0, common.dw, common.width_per_h,
+                   common.mid, common.power, common.margin, tuple(shapes))
+
+
+def _fit_components(law: PairLaw, res: Callable, stacked: _Stacked, ef_frac: np.ndarray,
+                    f_ef: np.ndarray, lb_s: np.ndarray, ub_s: np.ndarray, polish: bool,
+                    n_starts: int = 8) -> PairLaw:
+    """Per-component shapes from the common fit ``law`` (see ``fit_pair``; ``res(law)`` its
+    residuals): each component's (scale, shape, margin) fitted alone to its EF force (as a
+    fraction of the sample's total, ``ef_frac`` (n, 2)) from the common shape and the
+    standard starts, then all together on ``res``; the common law is kept unless it wins."""
+    from scipy.optimize import least_squares, minimize
+
+    base = np.array([law.d0, law.dw, law.width_per_h, law.mid, law.power, law.margin])
+    lb = np.concatenate([[-30.0, -30.0], lb_s, lb_s])
+    ub = np.concatenate([[30.0, 30.0], ub_s, ub_s])
+    y0 = np.clip(np.concatenate([np.log(law.scale[:2]), base, base]), lb + 1e-12, ub - 1e-12)
+
+    def r2(y: np.ndarray) -> np.ndarray:
+        return res(_comp_law(np.clip(y, lb, ub), law))
+
+    start = float(np.max(np.abs(r2(y0))))
+    y = y0.copy()
+    starts = [base] + [np.array([*st, mg]) for st in ([0.9, 0.9, 0.5, 0.5, 2.0], [0.1, 0.95, 0.5, 0.5, 2.0],
+                                                      [0.5, 0.99, 0.3, 0.5, 1.5], [0.01, 0.9, 1.0, 0.3, 2.0])
+                       for mg in (0.0, 0.5 * ub_s[-1])][: max(1, n_starts) + 1]
+    for k in range(2):
+        sl = np.r_[k, 2 + 6 * k: 8 + 6 * k]
+
+        def rk(z: np.ndarray, k: int = k, sl: np.ndarray = sl) -> np.ndarray:
+            yy = y.copy()
+            yy[sl] = np.clip(z, lb[sl], ub[sl])
+            return stacked.comp_forces(_comp_law(yy, law), 2)[:, k] / f_ef - ef_frac[:, k]
+
+        best_k = None
+        for st in starts:
+            z0 = np.clip(np.concatenate([[y0[k]], st]), lb[sl] + 1e-12, ub[sl] - 1e-12)
+            tot = rk(z0) + ef_frac[:, k]
+            ok = tot > 0
+            if ok.any():
+                z0[0] += np.log(np.median(ef_frac[ok, k] / tot[ok]))
+            z0 = np.clip(z0, lb[sl] + 1e-12, ub[sl] - 1e-12)
+            sol = least_squares(rk, z0, bounds=(lb[sl], ub[sl]), x_scale="jac", max_nfev=300)
+            e = float(np.max(np.abs(sol.fun)))
+            if best_k is None or e < best_k[0]:
+                best_k = (e, sol.x)
+        y[sl] = best_k[1]
+    sol = least_squares(r2, np.clip(y, lb + 1e-12, ub - 1e-12), bounds=(lb, ub), x_scale="jac", max_nfev=400)
+    if float(np.max(np.abs(sol.fun))) < float(np.max(np.abs(r2(y)))):
+        y = sol.x
+    best = float(np.max(np.abs(r2(y))))
+    if polish:
+        span = ub - lb
+        pol = minimize(lambda z: float(np.max(np.abs(r2(lb + np.clip(z, 0, 1) * span)))), (y - lb) / span,
+                       method="Nelder-Mead", options={"maxfev": 6000, "xatol": 1e-7, "fatol": 1e-6})
+        if pol.fun < best:
+            y, best = lb + np.clip(pol.x, 0, 1) * span, float(pol.fun)
+    return _comp_law(y, law) if best < start else law
 
 
 # ------------------------------------------------------------------ entry point
@@ -687,8 +828,6 @@ def fit_pair(samples: Sequence[Sample], max_margin: float = PROBE_MARGIN, polish
 def recollect(km: KneeContactModel, pair: dict[str, Any], samples: Sequence[Sample],
               margin: float) -> list[Sample]:
     """The samples with MuJoCo's contacts collected again with every pair's margin = ``margin``."""
-    from dataclasses import replace
-
     fam = pose_family(km, pair)
     saved = km.model.pair_margin.copy()
     km.model.pair_margin[:] = margin
@@ -696,10 +835,7 @@ def recollect(km: KneeContactModel, pair: dict[str, Any], samples: Sequence[Samp
     try:
         for smp in samples:
             _, _, u = fam(smp.flexion, smp.approach, 0.0)
-            d, w, pos, nrm, ah, ti, cj = mj_contacts(km, pair, smp.qpos, u)
-            unit, h = pair_unit(km, pair, ti, cj)
-            out.append(replace(smp, delta=d, weight=w, pos=pos, normal=nrm, ahat=ah, unit=unit, h=h,
-                               comp=km.pieces[pair["casting"]].component[cj]))
+            out.append(with_contacts(km, pair, smp, smp.qpos, u))
     finally:
         km.model.pair_margin[:] = saved
     return out
@@ -711,13 +847,15 @@ def _pair_names(spec: Any, base: str) -> list[Any]:
 
 def pair_parameters(km: KneeContactModel, pair: dict[str, Any], law: PairLaw, ahat: float,
                     target_piece: np.ndarray, casting_piece: np.ndarray) -> tuple:
-    """(S, solimp rows (k,5)) of MJCF pairs between the given pieces under ``law``."""
+    """(S, solimp rows (k,5), margins (k,)) of MJCF pairs between the given pieces under
+    ``law``: margin_ij = margin[comp_j] - sag_ij."""
     unit, h = pair_unit(km, pair, target_piece, casting_piece)
     comp = km.pieces[pair["casting"]].component[np.asarray(casting_piece, np.int64)]
     scale = np.asarray(law.scale, float)
     stiff = scale[np.minimum(comp, len(scale) - 1)] * unit * ahat
-    imp = np.column_stack([np.broadcast_to(np.asarray(v, float), h.shape) for v in law.solimp(h)])
-    return stiff, imp
+    imp = np.column_stack([np.broadcast_to(np.asarray(v, float), h.shape) for v in law.solimp(h, comp)])
+    margin = np.broadcast_to(law.margins(comp), h.shape) - pair_sag(km, pair, target_piece, casting_piece)
+    return stiff, imp, margin
 
 
 def calibrate_contact(
@@ -757,11 +895,12 @@ def calibrate_contact(
         med = medial_component(cmesh, km.mesh_meta[pair["casting"]]["body"])
         ncomp = int(km.pieces[pair["casting"]].component.max()) + 1
         law, rel = fit_pair(samples, medial=med, ncomp=ncomp)
-        if law.margin < PROBE_MARGIN:
+        if law.max_margin() < PROBE_MARGIN:
             # refit on the contacts MuJoCo makes at the fitted margin (the probe margin moves
             # near pairs' contact points slightly); the margin cannot grow past it now
-            samples = recollect(km, pair, samples, law.margin)
-            law, rel = fit_pair(samples, max_margin=law.margin, medial=med, ncomp=ncomp)
+            mg = max(law.max_margin(), 0.0)
+            samples = recollect(km, pair, samples, mg)
+            law, rel = fit_pair(samples, max_margin=mg, medial=med, ncomp=ncomp)
         share_err = float("nan")
         if med is not None and len(law.scale) == 2:
             fc = predicted_component_forces(samples, law, 2)
@@ -785,11 +924,12 @@ def calibrate_contact(
                                  f"of {pair['target']!r} and {pair['casting']!r}", package_path)
             ti.append(t_geoms[a])
             cj.append(c_geoms[b])
-        stiff, imp = pair_parameters(km, pair, law, ahat, np.asarray(ti), np.asarray(cj))
-        for p, s_ij, imp_ij in zip(ps, stiff, imp, strict=True):
+        stiff, imp, marg = pair_parameters(km, pair, law, ahat, np.asarray(ti), np.asarray(cj))
+        for p, s_ij, imp_ij, m_ij in zip(ps, stiff, imp, marg, strict=True):
             p.solref = np.array([-s_ij, -2.0 * np.sqrt(s_ij)])
             p.solimp = imp_ij
-            p.margin = law.margin
+            p.margin = float(m_ij)
+            p.gap = max(0.0, -float(m_ij))  # MuJoCo needs margin + gap >= 0
         k_med = int(np.argsort(stiff)[len(stiff) // 2])
         solref = (float(-stiff[k_med]), float(-2.0 * np.sqrt(stiff[k_med])))
         solimp = tuple(float(v) for v in imp[k_med])
@@ -802,8 +942,10 @@ def calibrate_contact(
                           "law": {"scale": list(law.scale), "d0": law.d0, "dw": law.dw,
                                   "width_per_h": law.width_per_h, "mid": law.mid, "power": law.power,
                                   "margin": law.margin,
+                                  "comp_shape": [list(c) for c in law.comp_shape],
                                   "per_pair": "S_ij = scale[comp_j] min(A_i, A_j) K_ij / h_ij ahat, "
-                                              "solimp width_ij = width_per_h h_ij"},
+                                              "solimp width_ij = width_per_h[comp_j] h_ij, "
+                                              "margin_ij = margin[comp_j] - (sag_i + sag_j)"},
                           "fit": {"force_rel_err_max": fits[-1].force_rel_err_max,
                                   "force_rel_err_rms": fits[-1].force_rel_err_rms,
                                   "medial_share_err_max": share_err if np.isfinite(share_err) else None,

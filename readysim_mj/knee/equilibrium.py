@@ -39,7 +39,16 @@ collision pass with every pair's margin raised by that distance (a "probe"); the
 pairs get a margin that makes MuJoCo's bounding-sphere test reject them. The probe stays
 valid while no casting body has moved by more than ``CULL_DISTANCE`` relative to its
 target body (|dt| + |dtheta| x reach of its pieces), so culling never drops a contact: the
-residual is the same as with every pair.
+residual is the same as with every pair. MuJoCo still visits every explicit pair per
+collision (a bounding-sphere test, ~18 ns each: ~1.7 ms for 94k pairs). With
+``SLOT_PAIRS`` > 0 (off by default) the solver evaluates on a *slot model*: the package MJCF
+compiled with only that many pair slots, into which each probe writes the active pairs' geoms
+and parameters (in the full model's order); the full model serves the probes only. When more
+pairs are near than there are slots, the nearest ones are taken and the validity budget
+shrinks to match (more probes, same residual). Measured on lenhart2015 (167k pairs, loaded
+2-core box) it saved little (median solve 518 vs 623 ms CPU, the sweep's CPU no better): the
+probes' narrowphase and the active pairs' GJK calls, not the pair loop, dominate there, and
+building the slot model costs ~10 s per package, so it stays off.
 
 ``settle_by_simulation`` reaches the same state by damped forward dynamics (primary
 coordinates held by resetting them each step), for the speed comparison.
@@ -52,6 +61,7 @@ import re
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import mujoco
@@ -65,6 +75,9 @@ DEFAULT_TOL_FORCE = 0.1  # N
 DEFAULT_TOL_TORQUE = 0.01  # N m
 CULL_DISTANCE = 0.006  # m: probe distance beyond the pairs' margins (see pair culling)
 _FD_STEP = 1e-6  # coordinate units (m or rad)
+SLOT_PAIRS = 0  # pair slots of the solver's slot model (see pair culling); 0: off (default)
+_PAIR_FIELDS = ("pair_dim", "pair_geom1", "pair_geom2", "pair_signature", "pair_solref",
+                "pair_solreffriction", "pair_solimp", "pair_margin", "pair_gap", "pair_friction")
 
 __all__ = [
     "BodyLoad",
@@ -278,6 +291,10 @@ class _Cull:
     ref_t: np.ndarray | None = None
     probes: int = 0
     n_active: int = 0
+    full: Any = None  # slot mode: the full model (probes) and its data; None: cull in place
+    full_data: Any = None
+    src: dict[str, np.ndarray] | None = None  # slot mode: the full model's pair arrays
+    off_margin: np.ndarray | None = None  # slot mode: per slot, a margin that rejects it
 
 
 _BUDGET_STEP = 0.001  # m: the active set covers this much motion beyond the current one
@@ -321,9 +338,33 @@ def _moved(cull: _Cull, d) -> float:
 
 def _set_active(cull: _Cull, m, budget: float) -> None:
     cull.budget = min(budget, cull.distance)
-    active = cull.pdist <= cull.margin0 + cull.budget
-    m.pair_margin[:] = np.where(active, cull.margin0, cull.margin_off)
-    cull.n_active = int(active.sum())
+    if cull.full is None:
+        active = cull.pdist <= cull.margin0 + cull.budget
+        m.pair_margin[:] = np.where(active, cull.margin0, cull.margin_off)
+        cull.n_active = int(active.sum())
+        return
+    rel = cull.pdist - cull.margin0
+    active = rel <= cull.budget
+    k = int(m.npair)
+    if int(active.sum()) > k:  # more near pairs than slots: the nearest k, a smaller budget
+        cut = float(np.partition(rel, k)[k])
+        if cut <= 0.0:
+            raise SolverError(f"{int(np.sum(rel <= 0))} explicit contact pairs are in contact, more than "
+                              f"the solver's {k} pair slots; raise equilibrium.SLOT_PAIRS")
+        cull.budget = min(cull.budget, max(0.0, np.nextafter(cut, -np.inf)))
+        active = rel < cut
+    idx = np.flatnonzero(active)[:k]  # the full model's order: sorted by signature, as compiled
+    n = len(idx)
+    for name, arr in cull.src.items():
+        getattr(m, name)[:n] = arr[idx]
+    # free slots: the last pair's geoms with a margin no bounding sphere passes
+    if n < k:
+        last = idx[-1] if n else 0
+        for name, arr in cull.src.items():
+            getattr(m, name)[n:] = arr[last]
+        m.pair_gap[n:] = 0.0
+        m.pair_margin[n:] = cull.off_margin[last]
+    cull.n_active = n
 
 
 def _cull_update(cull: _Cull, m, d, safety: float = 1.0) -> str:
@@ -343,6 +384,12 @@ def _cull_update(cull: _Cull, m, d, safety: float = 1.0) -> str:
 def _probe(cull: _Cull, m, d) -> None:
     """Collide every pair with its margin raised by ``cull.distance`` (kinematics of ``d``),
     store each pair's contact distance, and activate those within the budget."""
+    m_eval = m
+    if cull.full is not None:  # slot mode: probe on the full model at the same pose
+        m, dd = cull.full, cull.full_data
+        dd.qpos[:] = d.qpos
+        mujoco.mj_kinematics(m, dd)
+        d = dd
     m.pair_margin[:] = cull.margin0 + cull.distance
     mujoco.mj_collision(m, d)
     n = d.ncon
@@ -355,7 +402,85 @@ def _probe(cull: _Cull, m, d) -> None:
     cull.pdist = pdist
     cull.ref_R, cull.ref_t = _relative(cull, d)
     cull.probes += 1
-    _set_active(cull, m, _BUDGET_STEP)
+    _set_active(cull, m_eval, _BUDGET_STEP)
+
+
+_PAIR_RX = re.compile(rb"<pair\b[^>]*/>\s*")
+# model sizes allowed to differ between the full and the slot model (all else must match)
+_SLOT_SIZES_FREE = {"npair", "nnames", "nnames_map", "nbuffer", "npaths"}
+
+
+def _slot_model(pkg, model, n_slots: int | None = None):
+    """``model`` (the package's compiled model, possibly edited after loading) with only
+    ``n_slots`` explicit pairs, or None (no spec, or too few pairs to gain): the package MJCF
+    compiled without its ``<pair>`` elements plus ``n_slots`` placeholder pairs that name every
+    paired geom (so MuJoCo prepares each geom's collision data), then every other array copied
+    from ``model``; None as well when any model size but the pairs' and names' differs."""
+    n_slots = SLOT_PAIRS if n_slots is None else int(n_slots)
+    if n_slots < 1 or model.npair <= 2 * n_slots:
+        return None
+    path = getattr(pkg, "path", None)
+    xml_file = None if path is None else Path(path) / "model.xml"
+    try:
+        if xml_file is not None and xml_file.is_file():
+            text = xml_file.read_bytes()
+            base = str(xml_file.parent) + "/"
+        elif getattr(pkg, "spec", None) is not None:
+            text = pkg.spec.to_xml().encode()
+            base = pkg.spec.modelfiledir or ""
+        else:
+            return None
+        s2 = mujoco.MjSpec.from_string(_PAIR_RX.sub(b"", text).decode())
+        s2.modelfiledir = base
+        # placeholders: a pair through every paired geom first, then any pairs
+        g1, g2 = model.pair_geom1, model.pair_geom2
+        _, first1 = np.unique(g1, return_index=True)
+        _, first2 = np.unique(g2, return_index=True)
+        cover = np.unique(np.concatenate([first1, first2]))
+        if len(cover) > n_slots:
+            return None
+        rest = np.setdiff1d(np.arange(n_slots), cover)[: n_slots - len(cover)]
+        for k in np.concatenate([cover, rest]):
+            s2.add_pair(geomname1=mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, int(g1[k])),
+                        geomname2=mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, int(g2[k])))
+        m2 = s2.compile()
+    except Exception:  # noqa: BLE001 - any failure: solve on the full model as before
+        return None
+    for name in dir(model):
+        if name.startswith("n") and isinstance(getattr(model, name, None), int) and \
+                name not in _SLOT_SIZES_FREE and getattr(m2, name, None) != getattr(model, name):
+            return None
+    if m2.npair != n_slots:
+        return None
+    for name in dir(model):
+        if name.startswith(("pair_", "name", "_")):
+            continue
+        try:
+            a = getattr(model, name)
+        except Exception:  # noqa: BLE001
+            continue
+        if isinstance(a, np.ndarray) and a.flags.writeable:
+            b = getattr(m2, name, None)
+            if isinstance(b, np.ndarray) and b.shape == a.shape and b.dtype == a.dtype:
+                b[...] = a
+    for name in dir(model.opt):
+        if not name.startswith("_"):
+            try:
+                setattr(m2.opt, name, getattr(model.opt, name))
+            except (AttributeError, TypeError):
+                pass
+    return m2
+
+
+def _make_slot_cull(full, slot_model, distance: float) -> _Cull | None:
+    """A slot-mode cull: probes on ``full`` (its own data), evaluations on ``slot_model``."""
+    cull = _make_cull(full, distance)
+    if cull is None:
+        return None
+    cull.full, cull.full_data = full, mujoco.MjData(full)
+    cull.src = {name: getattr(full, name).copy() for name in _PAIR_FIELDS}
+    cull.off_margin = -(full.geom_rbound[full.pair_geom1] + full.geom_rbound[full.pair_geom2]) - 1.0
+    return cull
 
 
 @dataclass
@@ -386,6 +511,7 @@ class _Context:
     sec_adr: np.ndarray | None = None  # qpos address of each secondary (all carriers) or None
     fast: tuple | None = None  # (base qpos, non-secondary coordinate indices, their values)
     cull: _Cull | None = None
+    model_full: Any = None  # every explicit pair (probes); ``model`` may be the slot model
 
 
 _CACHE: dict[tuple, _Context] = {}
@@ -434,7 +560,9 @@ def _context(pkg) -> _Context:
     sec = np.array([cmap.index(n) for n in names])
     kinds = {c["name"]: c.get("motion_type", "rotational") for c in meta["coordinates"]}
     rot = np.array([kinds[n] != "translational" for n in names])
-    model = copy.deepcopy(pkg.model)
+    model_full = copy.deepcopy(pkg.model)
+    slot = _slot_model(pkg, model_full)
+    model = slot if slot is not None else model_full
     model_nc = copy.deepcopy(pkg.model)
     model_nc.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
     ligs = [lg for lg in meta.get("ligaments", [])]
@@ -482,7 +610,9 @@ def _context(pkg) -> _Context:
     dependent = {lk.coordinate for lk in cmap.links if lk.function is not None}
     if all(n in carriers and n not in dependent for n in names):
         ctx.sec_adr = np.array([carriers[n] for n in names], int)
-    ctx.cull = _make_cull(model, CULL_DISTANCE)
+    ctx.model_full = model_full
+    ctx.cull = _make_slot_cull(model_full, model, CULL_DISTANCE) if slot is not None else \
+        _make_cull(model, CULL_DISTANCE)
     if len(_CACHE) > 4:
         _CACHE.clear()
     _CACHE[key] = ctx
@@ -683,7 +813,7 @@ def _residual_on(ctx, m, d, coords, rl, jmap) -> tuple[np.ndarray, float]:
 
 def _with_gravity(ctx: _Context, on: bool) -> None:
     bit = int(mujoco.mjtDisableBit.mjDSBL_GRAVITY)
-    for m in (ctx.model, ctx.model_nc):
+    for m in {id(x): x for x in (ctx.model, ctx.model_nc, ctx.model_full) if x is not None}.values():
         if on:
             m.opt.disableflags &= ~bit
         else:
@@ -1129,7 +1259,9 @@ def settle_by_simulation(
     jmap = ctx.cmap.jacobian(base)
     m = copy.deepcopy(ctx.model)
     cull = None
-    if ctx.cull is not None:
+    if ctx.cull is not None and ctx.cull.full is not None:
+        cull = _make_slot_cull(ctx.model_full, m, ctx.cull.distance)
+    elif ctx.cull is not None:
         m.pair_margin[:] = ctx.cull.margin0
         cull = _make_cull(m, ctx.cull.distance)
     m.opt.timestep = timestep

@@ -19,6 +19,10 @@ resolves the contact area finely enough for the per-pair elastic-foundation law 
 (~95k, mj_collision ~3.5-5.5 ms on the 2-core dev box vs ~1-2 ms at 6 mm). A height field of the tibial plateau is as accurate but ~20x slower. ``"coacd"`` (CoACD on the sheet, optionally
 thickened first) and ``"hull"`` (one convex hull) are kept for comparison.
 
+Each piece also records its hull sag (``hull_sag``: how far the hull stands above the patch's
+own vertices, 0 on convex patches, ~s^2 / (8 R) over a groove of radius R), which the knee
+calibration subtracts from MuJoCo's depth pair by pair through the pair margin.
+
 Only the pairs the model's contact forces name collide: every geom added here has
 ``contype = conaffinity = 0`` and collides through explicit MjSpec ``<pair>``s
 (``add_contact_pair``), whose solref/solimp are per pair, so the soft contact can
@@ -43,7 +47,7 @@ import numpy as np
 from readysim_mj.errors import FormatError, ModelError
 
 METHODS = ("patches", "coacd", "hull")
-_VERSION = 2  # bump when an algorithm changes, so stale cache entries are not reused
+_VERSION = 3  # bump when an algorithm changes, so stale cache entries are not reused
 
 _DEFAULTS: dict[str, dict[str, Any]] = {
     "patches": {
@@ -73,6 +77,10 @@ class ContactGeometry:
     key: hex digest of the mesh arrays, method, params and algorithm version.
     build_time_s: seconds spent building (0.0-ish when read from the cache).
     from_cache: True when read from ``cache_dir``.
+    piece_sag: (npieces,) mean height (m) of each piece's hull above its own surface
+      vertices, along their normals (``hull_sag``): 0 for a convex patch, > 0 where the hull
+      bridges a concave one (the trochlear groove), so MuJoCo's depth overstates the overlap
+      by about the two pieces' sags; None when unknown ("coacd").
     """
 
     name: str
@@ -84,6 +92,7 @@ class ContactGeometry:
     key: str
     build_time_s: float
     from_cache: bool
+    piece_sag: np.ndarray | None = None
 
 
 # ---------------------------------------------------------------- mesh helpers
@@ -169,6 +178,38 @@ def _hull(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     flip = np.einsum("ij,ij->i", n, hv[hf[:, 0]] - c) < 0
     hf[flip] = hf[flip][:, [0, 2, 1]]
     return hv, hf.astype(np.int32)
+
+
+def hull_sag(vertices: np.ndarray, faces: np.ndarray, face_piece: np.ndarray,
+             pieces: Sequence[tuple[np.ndarray, np.ndarray]], cap: float = 0.004) -> np.ndarray:
+    """Per piece: mean over its surface vertices of the distance along the vertex normal
+    from the vertex to the piece's hull boundary (m, capped at ``cap``).
+
+    The hull of a convex patch passes through its vertices (0); over a concave patch it
+    is a lid above the surface, and two such pieces report a depth larger than the true
+    overlap by about the sum of their sags (``s^2 / (8 R)`` for a groove of radius R).
+    """
+    from scipy.spatial import ConvexHull, QhullError
+
+    v = np.asarray(vertices, float)
+    f = np.asarray(faces, np.int64)
+    vn = vertex_normals(v, f)
+    fp = np.asarray(face_piece, np.int64)
+    out = np.zeros(len(pieces))
+    for i, (pv, _) in enumerate(pieces):
+        vids = np.unique(f[fp == i])
+        if len(vids) == 0:
+            continue
+        try:
+            h = ConvexHull(np.asarray(pv, float))
+        except (QhullError, ValueError):
+            continue
+        a, b = h.equations[:, :3], -h.equations[:, 3]
+        an = vn[vids] @ a.T
+        slack = b[None, :] - v[vids] @ a.T
+        t = np.where(an > 1e-9, slack / np.where(an > 1e-9, an, 1.0), np.inf).min(axis=1)
+        out[i] = float(np.mean(np.clip(t, 0.0, cap)))
+    return out
 
 
 # ---------------------------------------------------------------- methods
@@ -323,15 +364,18 @@ def _load_cache(
             )
             patch = z["patch"].astype(np.int64)
             face_piece = z["face_piece"].astype(np.int64)
+            sag = z["sag"].astype(np.float64) if "sag" in z.files else None
     except (OSError, KeyError, ValueError):
         return None  # unreadable or stale entry: rebuild (and overwrite)
-    return ContactGeometry(name, pieces, patch, face_piece, method, params, key, 0.0, True)
+    return ContactGeometry(name, pieces, patch, face_piece, method, params, key, 0.0, True, sag)
 
 
 def _save_cache(path: Path, g: ContactGeometry) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     arrays: dict[str, np.ndarray] = {"n": np.array(len(g.pieces)), "patch": g.piece_patch,
                                      "face_piece": g.face_piece}
+    if g.piece_sag is not None:
+        arrays["sag"] = np.asarray(g.piece_sag, np.float64)
     for i, (pv, pf) in enumerate(g.pieces):
         arrays[f"v{i}"] = pv
         arrays[f"f{i}"] = pf
@@ -385,6 +429,7 @@ def build_contact_geometry(
         pieces, origin, face_piece = _coacd(v, f, p)
     else:
         pieces, origin, face_piece = [_hull(v)], [-1], np.zeros(len(f), np.int64)
+    sag = None if method == "coacd" else hull_sag(v, f, face_piece, pieces, float(p.get("thickness", 0.004)))
     g = ContactGeometry(
         name=name,
         pieces=tuple(pieces),
@@ -395,6 +440,7 @@ def build_contact_geometry(
         key=key,
         build_time_s=time.perf_counter() - t0,
         from_cache=False,
+        piece_sag=sag,
     )
     if path is not None:
         _save_cache(path, g)

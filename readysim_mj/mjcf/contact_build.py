@@ -5,7 +5,7 @@ thin convex prisms over small patches of its articular sheet
 (:mod:`readysim_mj.mjcf.contact`); each contact force becomes the MuJoCo pairs
 between its two meshes' pieces, so only those cartilage pairs collide. The
 meshes' elastic-foundation properties (thickness or back mesh, E, nu) and each mesh's
-triangle -> piece map (``face_piece``) and piece components go to the package metadata
+triangle -> piece map (``face_piece``), piece components and hull sags go to the package metadata
 for the knee's contact calibration, which sets solref/solimp per MJCF pair from the two
 patches' areas and layer thicknesses; until then the pairs carry a stiff placeholder
 stated in the report.
@@ -23,6 +23,12 @@ from readysim_mj.mjcf.transforms import compose, mat2quat
 # timeconst 5 ms, damping ratio 1; impedance ramps 0.95 -> 0.99 over 1 mm.
 DEFAULT_SOLREF = (0.005, 1.0)
 DEFAULT_SOLIMP = (0.95, 0.99, 0.001, 0.5, 2.0)
+# Patch sizes of the target (femur) and casting (tibia, patella) meshes. 3 mm casting patches
+# on 4 mm femoral ones cut the per-contact depth error at fixed poses by ~20 %, but calibrated
+# on lenhart2015 they fit the elastic foundation worse (TF CoP 4.2 vs 2.5 mm, PF force 0.29 vs
+# 0.24) with 1.8x the pairs, so both stay at 4 mm.
+TARGET_PATCH_SIZE = 0.004
+CASTING_PATCH_SIZE = 0.004
 
 
 def _mesh_pose(conv, mesh) -> tuple[np.ndarray, np.ndarray]:
@@ -43,6 +49,7 @@ def add_contacts(conv) -> None:
     osim = conv.osim
     meshes = {m.name: m for m in osim.contact_meshes}
     used = []
+    casting = {f.casting_mesh.split("/")[-1] for f in osim.contact_forces}
     for f in osim.contact_forces:
         for ref in (f.target_mesh, f.casting_mesh):
             key = ref.split("/")[-1]
@@ -62,7 +69,9 @@ def add_contacts(conv) -> None:
             raise MissingFileError(f"contact mesh {m.name!r}: {e.message}", osim.path, line=m.line) from None
         data = read_mesh(path)
         verts = data.vertices * np.asarray(m.scale_factors, float)
-        geo = build_contact_geometry(verts, data.faces, m.name, cache_dir=conv.options.cache_dir)
+        size = CASTING_PATCH_SIZE if key in casting else TARGET_PATCH_SIZE
+        geo = build_contact_geometry(verts, data.faces, m.name, cache_dir=conv.options.cache_dir,
+                                     patch_size=size)
         r, t = _mesh_pose(conv, m)
         geoms[key] = add_contact_geometry(conv.spec, conv.body(m.body), geo, pos=t, quat=mat2quat(r))
         conv.note(
@@ -98,6 +107,7 @@ def add_contacts(conv) -> None:
                 "pieces": len(geo.pieces),
                 "piece_component": geo.piece_patch.tolist(),
                 "face_piece": geo.face_piece.tolist(),
+                "piece_sag": None if geo.piece_sag is None else np.asarray(geo.piece_sag).tolist(),
                 "cache_key": geo.key,
             }
         )
