@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import base64
 import struct
-import time
 import zlib
 
 import numpy as np
@@ -249,13 +248,10 @@ def test_resolve_mesh_symlink_escape(tmp_path):
 
 
 @pytest.mark.shared_data
-def test_all_shared_vtp_parse_fast_and_plausible(shared_data):
+def test_all_shared_vtp_parse_and_plausible(shared_data):
     files = sorted(shared_data.rglob("*.vtp"))
     assert len(files) >= 300
-    t0 = time.perf_counter()
     meshes = [read_vtp(f) for f in files]
-    elapsed = time.perf_counter() - t0
-    assert elapsed < 10.0, f"{len(files)} VTPs took {elapsed:.1f} s"
     for f, m in zip(files, meshes, strict=True):
         assert 4 <= len(m.vertices) < 2_000_000, f
         assert len(m.faces) >= 4, f

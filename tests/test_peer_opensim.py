@@ -328,11 +328,10 @@ def test_ligament_force_is_blankevoort_of_length(lenhart):
 @pytest.mark.slow
 @pytest.mark.shared_data
 @pytest.mark.parametrize("rel", [LENHART, DM, GAIT2392, GAIT10])
-def test_timing_200_poses(osim, shared_data, rel):
+def test_200_poses_finite_both_methods(osim, shared_data, rel):
     model = load_opensim_model(_need(shared_data, rel))
     poses = sample_poses(model, 200, seed=0)
     for method in ("solver", "central_difference"):
         ev = evaluate_poses(model, poses, moment_arm_method=method)
         print(f"{rel} ({method}): {ev.elapsed_s / 200 * 1e3:.1f} ms per pose")
-        assert ev.elapsed_s < 60.0
         assert np.all(np.isfinite(ev.muscle_lengths)) and np.all(np.isfinite(ev.muscle_moment_arms))

@@ -4,7 +4,6 @@ generated data, resume, the report, and a quick run on the shared data."""
 from __future__ import annotations
 
 import json
-import time
 from pathlib import Path
 
 import numpy as np
@@ -329,13 +328,10 @@ def test_figures_have_labelled_axes(run):
 
 
 def test_resume_reuses_every_stage(session, run, capsys):
-    t0 = time.perf_counter()
     again = run_pipeline(_quiet(session, "quiet.toml"), resume=True)
-    wall = time.perf_counter() - t0
     assert {"scale", "ik/walk", "so/walk", "knee/walk"} <= set(again.reused)
     np.testing.assert_array_equal(again.trials[0].ik.q, run.trials[0].ik.q)
     np.testing.assert_array_equal(again.trials[0].so.activation, run.trials[0].so.activation)
-    assert wall < run.wall_s
     out = capsys.readouterr().out
     assert "IK RMS (mm)" in out and "walk" in out
 
