@@ -306,6 +306,12 @@ def _cmd_muscles_calibrate(args: argparse.Namespace) -> int:
     return cli_muscles_calibrate(args)
 
 
+def _cmd_muscles_chapter3(args: argparse.Namespace) -> int:
+    from readysim_mj.muscles.chapter3 import cli_chapter3
+
+    return cli_chapter3(args)
+
+
 def _cmd_gap_twin(args: argparse.Namespace) -> int:
     """Build a withheld-effect twin on a package (default: the built-in model) and diagnose it."""
     from readysim_mj.gap.attribution import diagnose
@@ -470,6 +476,16 @@ def build_parser() -> argparse.ArgumentParser:
     pmc.add_argument("-o", "--out", required=True, help="output package folder")
     pmc.add_argument("--quick-fit", action="store_true", help="coarser MuJoCo actuator refit")
     pmc.set_defaults(func=_cmd_muscles_calibrate)
+    pm3 = mus_sub.add_parser("chapter3", help="max isometric flexion/extension with the deformable vs the "
+                             "prescribed knee: torques, passive vs active moment arms, tibial AP translation")
+    pm3.add_argument("package", help="model package folder (a converted lenhart2015 or another deformable knee)")
+    pm3.add_argument("--out", default="chapter3", help="output folder for chapter3.md/.json/.png/_curves.csv")
+    pm3.add_argument("--angles", default=None, help="knee flexion angles in deg, comma separated "
+                     "(default: 5,15,30,45,60,75,90,105,120)")
+    pm3.add_argument("--quick", action="store_true", help="three angles only")
+    pm3.add_argument("--df", type=float, default=10.0, help="force perturbation of the moment arms [N]")
+    pm3.add_argument("--no-moment-arms", action="store_true", help="torques and AP translation only")
+    pm3.set_defaults(func=_cmd_muscles_chapter3)
 
     pg = sub.add_parser("gap", help="sim-to-real gap diagnosis")
     gap_sub = pg.add_subparsers(dest="gap_verb", metavar="GAP_VERB", required=True)

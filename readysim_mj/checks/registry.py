@@ -43,6 +43,7 @@ CHECK_MODULES = [
     "readysim_mj.checks.muscle_checks",
     "readysim_mj.checks.gap_checks",
     "readysim_mj.checks.strength_checks",
+    "readysim_mj.checks.chapter3_checks",
     "readysim_mj.checks.so_etibia_checks",
     "readysim_mj.checks.demo_checks",
 ]
