@@ -257,3 +257,16 @@ def test_gait_loads_only_from_a_converged_run(tmp_path):
     assert got["ch4.S1.gait.tf_contact.peak"].difference == pytest.approx(310.0 - 402.0)
     assert got["ch6.subject2.gait.pcl.peak_force"].ours == pytest.approx(150.0)
     assert "ch4.S1.gait.acl.peak_force" not in got  # no number, no record
+
+
+def test_strength_records_from_the_default_model_run(tmp_path):
+    res = tmp_path / "r"
+    res.mkdir()
+    for model, peak in (("default", 180.0), ("lenhart2015", 999.0)):
+        (res / f"s_{model}.json").write_text(json.dumps({"name": "strength", "kind": "validate", "metrics": {
+            "model": model, "ext_peak_nm_after": peak, "ext_peak_angle_after_deg": 30.0,
+            "flex_peak_angle_after_deg": 45.0, "ext_rms_nm": 20.0, "flex_rms_nm": 10.0}}))
+    got = {r.record_id: r for r in reproduce(results_dir=res).computed}
+    assert got["ch3.model.S1.extension.peak_torque"].ours == pytest.approx(180.0)  # not lenhart's
+    assert got["ch3.model.S1.extension.peak_torque"].difference == pytest.approx(180.0 - 156.4)
+    assert got["ch3.model.S1.flexion.rms_vs_mean"].ours == pytest.approx(10.0)

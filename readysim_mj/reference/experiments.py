@@ -280,7 +280,8 @@ def run_experiments(recs: dict[str, Record], run: RunFolder | None) -> list[Repr
 @dataclass(frozen=True)
 class ResultsFolder:
     """JSON documents written by ``readysim-mj validate|bench NAME --json FILE`` in one folder,
-    by check name (benchmarks as ``bench:NAME``); the newest file wins for a repeated name."""
+    by check name (benchmarks as ``bench:NAME``; a check whose metrics name a ``model`` also as
+    ``NAME@MODEL``); the newest file wins for a repeated name."""
 
     path: Path
     docs: dict[str, dict[str, Any]]
@@ -317,7 +318,11 @@ def read_results_folder(path: str | Path) -> ResultsFolder:
                 and isinstance(doc.get("metrics"), dict)):
             continue
         doc["_file"] = f.name
-        docs[doc["name"] if doc.get("kind", "validate") == "validate" else f"bench:{doc['name']}"] = doc
+        key = doc["name"] if doc.get("kind", "validate") == "validate" else f"bench:{doc['name']}"
+        docs[key] = doc
+        model = doc["metrics"].get("model")
+        if isinstance(model, str):  # checks run per model (strength) are also kept per model
+            docs[f"{key}@{model}"] = doc
     return ResultsFolder(p, docs)
 
 
@@ -433,6 +438,31 @@ def ch3_isometric(recs: dict[str, Record], res: ResultsFolder) -> list[Reproduct
     return out
 
 
+def ch3_strength(recs: dict[str, Record], res: ResultsFolder) -> list[Reproduction]:
+    """Chapter 3 model torques from ``validate strength`` on the built-in default model (model
+    S1's Table 3.1 muscles) after calibration: peak extension torque and angle, peak flexion
+    angle, RMS to the target (ours: Anderson 2007 scaled to the dissertation's cohort, theirs:
+    the mean of their 12 subjects), prescribed knee."""
+    key = "strength@default"
+    if key not in res.docs:
+        return []
+    wall = res.metric(key, "calibrate_wall_s") or 0.0
+    note = f"default model after calibration (prescribed knee), target Anderson 2007; {res.source(key)}"
+    pick = {
+        "ch3.model.S1.extension.peak_torque": "ext_peak_nm_after",
+        "ch3.model.S1.extension.peak_angle": "ext_peak_angle_after_deg",
+        "ch3.model.S1.flexion.peak_angle": "flex_peak_angle_after_deg",
+        "ch3.model.S1.extension.rms_vs_mean": "ext_rms_nm",
+        "ch3.model.S1.flexion.rms_vs_mean": "flex_rms_nm",
+    }
+    out: list[Reproduction] = []
+    for rid, metric in pick.items():
+        v = res.metric(key, metric)
+        if rid in recs and v is not None:
+            out.append(_rep(recs[rid], v, None, note, wall))
+    return out
+
+
 # so-healthy metric -> (records, factor to the record's unit); converged frames only
 GAIT_LOADS: dict[str, tuple[tuple[str, ...], float]] = {
     "tf_peak_bw": (("ch4.S1.gait.tf_contact.peak", "ch4.S2.gait.tf_contact.peak"), 100.0),
@@ -466,7 +496,8 @@ def ch4_gait_loads(recs: dict[str, Record], res: ResultsFolder) -> list[Reproduc
     return out
 
 
-RESULT_EXPERIMENTS: tuple[ResultExperiment, ...] = (ch5_knee_kinematics, ch3_isometric, ch4_gait_loads)
+RESULT_EXPERIMENTS: tuple[ResultExperiment, ...] = (ch5_knee_kinematics, ch3_isometric, ch3_strength,
+                                                    ch4_gait_loads)
 
 EXPERIMENTS: tuple[Experiment, ...] = (table3_1_parameters, run_experiments)
 
