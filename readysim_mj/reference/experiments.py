@@ -396,6 +396,14 @@ def ch5_knee_kinematics(recs: dict[str, Record], res: ResultsFolder) -> list[Rep
     return out
 
 
+# chapter 3 muscle label (validate chapter3 metric suffix) -> the dissertation's muscle name
+CH3_MUSCLES: dict[str, str] = {
+    "RF": "rectus_femoris", "VM": "vastus_medialis", "VL": "vastus_lateralis",
+    "VI": "vastus_intermedius", "SM": "semimembranosus", "ST": "semitendinosus",
+    "BFL": "biceps_femoris_long", "BFS": "biceps_femoris_short",
+}
+
+
 def ch3_isometric(recs: dict[str, Record], res: ResultsFolder) -> list[Reproduction]:
     """Chapter 3 deformable vs prescribed knee from ``validate chapter3`` (lenhart2015 as the
     healthy knee, held against both of the dissertation's models S1 and S2)."""
@@ -415,9 +423,25 @@ def ch3_isometric(recs: dict[str, Record], res: ResultsFolder) -> list[Reproduct
         "ch3.tibial_ap.S1.flexion.peak": "tibia_ap_peak_mm",
         "ch3.tibial_ap.S2.flexion.peak": "tibia_ap_peak_mm",
     }
+    for model in ("S1", "S2"):
+        simple.update({
+            f"ch3.deformable.{model}.extension.torque_change_60deg": "ext_torque_change_60deg_pct",
+            f"ch3.deformable.{model}.extension.torque_rms_difference": "ext_torque_rms_diff_nm",
+            f"ch3.deformable.{model}.flexion.torque_rms_difference": "flex_torque_rms_diff_nm",
+            f"ch3.deformable.{model}.extension.muscle_force_change": "ext_muscle_force_change_pct",
+            f"ch3.deformable.{model}.flexion.muscle_force_change": "flex_muscle_force_change_pct",
+            f"ch3.deformable.{model}.flexion.torque_change_30deg": "flex_torque_change_30deg_pct",
+            f"ch3.tibial_ap.{model}.extension.peak": "tibia_ap_ext_peak_mm",
+        })
+        for label, muscle in CH3_MUSCLES.items():
+            simple[f"ch3.table3_2.{model}.{muscle}.rms_moment_arm_change"] = f"ma_rms_change_mm_{label}"
+            simple[f"ch3.isometric.{model}.{muscle}.peak_moment_arm"] = f"ma_active_peak_mm_{label}"
+            simple[f"ch3.passive.{model}.{muscle}.peak_moment_arm"] = f"ma_passive_peak_mm_{label}"
     for rid, key in simple.items():
-        if rid in recs and m[key] is not None:
-            out.append(_rep(recs[rid], float(m[key]), None, note, wall))
+        v = m[key] if key in m else res.metric("chapter3", key)
+        if rid in recs and v is not None:
+            extra = "; peak over the protocol's angles" if "peak_moment_arm" in rid else ""
+            out.append(_rep(recs[rid], float(v), None, note + extra, wall))
     q, h, fl, ex = (m["quad_ma_rms_change_mm"], m["ham_ma_rms_change_mm"],
                     m["flex_torque_increase_pct"], m["ext_torque_change_pct"])
     f = recs.get("ch3.finding.hamstring_moment_arms_change_more")
@@ -431,8 +455,12 @@ def ch3_isometric(recs: dict[str, Record], res: ResultsFolder) -> list[Reproduct
     if f is not None and ex is not None:
         out.append(_rep(f, ex, abs(ex) <= 1.0, note + "; holds: |change| <= 1 %", wall))
     f = recs.get("ch3.finding.posterior_tibial_translation_flexion")
+    frac = res.metric("chapter3", "tibia_ap_flex_posterior_fraction")
     worst = m["tibia_ap_max_mm"] if m["tibia_ap_max_mm"] is not None else m["tibia_ap_peak_mm"]
-    if f is not None and worst is not None:
+    if f is not None and frac is not None:
+        out.append(_rep(f, frac, frac >= 1.0, note + "; ours: the fraction of angles with a "
+                        "posterior tibial translation in isometric flexion (holds at 1)", wall))
+    elif f is not None and worst is not None:
         out.append(_rep(f, worst, worst < 0.0, note + "; ours: the most anterior tibial "
                         "translation over angles in isometric flexion (holds when < 0)", wall))
     return out
