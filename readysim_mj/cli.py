@@ -98,9 +98,14 @@ def _cmd_convert(args: argparse.Namespace) -> int:
 
 
 def _load_package_or_convert(path: Path, marker_set: Path | None = None):
-    """A package folder, or an .osim converted on the fly into a temporary package."""
+    """A package folder, ``default`` (the built-in model), or an .osim converted on the fly into
+    a temporary package."""
     from readysim_mj.mjcf.package import load_package
 
+    if str(path) == "default" and not path.exists():
+        from readysim_mj.mjcf.default_model import load_default
+
+        return load_default()
     if path.is_dir():
         return load_package(path)
     if path.suffix.lower() == ".osim":
@@ -108,7 +113,7 @@ def _load_package_or_convert(path: Path, marker_set: Path | None = None):
 
         out = Path(tempfile.mkdtemp(prefix="readysim_pkg_"))
         return convert_osim(path, out / "package", ConvertOptions(visual_meshes=False, marker_set=marker_set))
-    raise ReadySimError("expected a package folder or an .osim file", path)
+    raise ReadySimError("expected a package folder, an .osim file or 'default'", path)
 
 
 def _cmd_ik(args: argparse.Namespace) -> int:
@@ -140,6 +145,10 @@ def _cmd_ik(args: argparse.Namespace) -> int:
     print(f"IK of {result.n_frames} frames: marker RMS {1e3 * float(np.nanmean(result.rms)):.2f} mm "
           f"(max {1e3 * float(np.nanmax(result.max)):.2f} mm), converged {int(np.sum(result.converged))}/{result.n_frames}")
     print(f"wrote {out / f'{stem}_ik.mot'} and {out / f'{stem}_marker_errors.csv'}")
+    if args.rrd:
+        from readysim_mj.api import record
+
+        print(f"wrote {record(pkg, result, path=args.rrd, trial=trial)}")
     return 0
 
 
@@ -159,7 +168,22 @@ def _cmd_scale(args: argparse.Namespace) -> int:
     for w in result.warnings:
         print(f"warning: {w}")
     print(f"wrote {result.package_path}")
+    if args.rrd:
+        print(f"wrote {_record_static(result, args.rrd)}")
     return 0
+
+
+def _record_static(result, path) -> Path:
+    """The scaled model at its static-trial pose with the averaged static markers (one frame)."""
+    import numpy as np
+
+    from readysim_mj.viz import RecordFrames, record
+
+    names, values = result.static_coordinates or ((), np.zeros(0))
+    st = result.static
+    frames = RecordFrames(time=np.zeros(1), q=np.asarray(values, float)[None, :], coordinates=tuple(names),
+                          markers=tuple(st.markers), marker_xyz=np.asarray(st.mean, float)[None])
+    return record(result.package, frames, path)
 
 
 def _cmd_view(args: argparse.Namespace) -> int:
@@ -192,6 +216,21 @@ def _cmd_so(args: argparse.Namespace) -> int:
                               out_dir=Path(args.out) / "so_frames" if args.mode == "deformable" else None,
                               resume=args.resume)
     paths = write_so_result(res, Path(args.out))
+    if args.rrd:
+        from readysim_mj.viz import RecordFrames, record
+
+        q = np.array(kin.q, float)
+        for j, c in enumerate(res.secondary_names if args.mode == "deformable" else ()):
+            if c in kin.coordinates:  # the solved secondary pose
+                q[:, kin.coordinates.index(c)] = res.secondary[:, j]
+        lig = args.mode == "deformable" and len(res.ligament_names) > 0
+        frames = RecordFrames(time=res.time, q=q, coordinates=tuple(kin.coordinates),
+                              muscles=tuple(res.muscle_names), activations=res.activation,
+                              muscle_forces=res.muscle_force, reserves=tuple(res.reserve_names),
+                              reserve_values=res.reserve_force,
+                              ligaments=tuple(res.ligament_names) if lig else (),
+                              ligament_forces=res.ligament_force if lig else None)
+        paths["recording"] = record(pkg, frames, args.rrd)
     print(f"static optimization ({args.mode}) of {len(res.time)} frames: {int(np.sum(res.converged))} converged, "
           f"max torque residual {float(np.nanmax(np.abs(res.torque_residual))):.3g}")
     for p in paths.values():
@@ -234,6 +273,14 @@ def _cmd_knee_passive(args: argparse.Namespace) -> int:
                         bool(sw.converged[i])])
     print(f"passive flexion: {len(sw.angles_deg)} angles, {int(np.sum(sw.converged))} converged "
           f"(quadriceps tone {sw.quad_tone:g} N); wrote {out / 'passive_flexion.csv'}")
+    if args.rrd:
+        from readysim_mj.viz import RecordFrames, record
+
+        coords = ("knee_flex_r", *sw.secondary_names)
+        q = np.column_stack([np.radians(sw.angles_deg), sw.secondary])
+        frames = RecordFrames(time=np.arange(len(sw.angles_deg), dtype=float), q=q, coordinates=coords,
+                              ligaments=tuple(sw.ligament_names), ligament_forces=sw.ligament_force)
+        print(f"wrote {record(pkg, frames, args.rrd)} (time axis: sweep step)")
     return 0
 
 
@@ -372,6 +419,7 @@ def build_parser() -> argparse.ArgumentParser:
     pv.set_defaults(func=_cmd_convert)
 
     pk = sub.add_parser("ik", help="marker inverse kinematics of a trial (TRC) on a package or .osim")
+    pk.add_argument("--rrd", metavar="PATH", help="also write a rerun recording (readysim-mj view PATH)")
     pk.add_argument("package", help="package folder or .osim")
     pk.add_argument("trial", help="marker trial (.trc)")
     pk.add_argument("-o", "--out", required=True, help="output folder")
@@ -385,6 +433,7 @@ def build_parser() -> argparse.ArgumentParser:
     pk.set_defaults(func=_cmd_ik)
 
     ps = sub.add_parser("scale", help="scale a package to a subject from a static marker trial")
+    ps.add_argument("--rrd", metavar="PATH", help="also write a rerun recording (readysim-mj view PATH)")
     ps.add_argument("package", help="package folder or .osim")
     ps.add_argument("static", help="static trial (.trc)")
     ps.add_argument("--mass", type=float, required=True, help="subject mass (kg)")
@@ -399,6 +448,7 @@ def build_parser() -> argparse.ArgumentParser:
     ps.set_defaults(func=_cmd_scale)
 
     po = sub.add_parser("so", help="static optimization of muscle forces over an IK motion")
+    po.add_argument("--rrd", metavar="PATH", help="also write a rerun recording (readysim-mj view PATH)")
     po.add_argument("package", help="package folder or .osim")
     po.add_argument("--ik", required=True, metavar="MOT", help="IK coordinates (.mot)")
     po.add_argument("--loads", metavar="XML", help="OpenSim ExternalLoads XML (force plates)")
@@ -427,6 +477,7 @@ def build_parser() -> argparse.ArgumentParser:
     pkc.add_argument("--levels", type=int, default=7, help="force levels per flexion")
     pkc.set_defaults(func=_cmd_knee_calibrate)
     pkp = knee_sub.add_parser("passive", help="passive flexion sweep with the secondary DOFs settled")
+    pkp.add_argument("--rrd", metavar="PATH", help="also write a rerun recording (readysim-mj view PATH)")
     pkp.add_argument("package", help="package folder or .osim")
     pkp.add_argument("-o", "--out", required=True)
     pkp.add_argument("--start", type=float, default=0.0)

@@ -55,3 +55,31 @@ def test_every_verb_has_working_help(capsys):
             main([*argv, "--help"])
         assert e.value.code == 0, argv
         assert "usage:" in capsys.readouterr().out
+
+
+def test_stages_write_recordings(tmp_path, capsys):
+    """--rrd on ik, so, scale and knee passive writes a recording rerun reads back."""
+    from readysim_mj.viz.readback import read_recording
+    from tests.test_pipeline import make_session
+
+    s = make_session(tmp_path / "data")
+    out = tmp_path / "out"
+    assert main(["ik", "default", str(s["walk"]), "-o", str(out), "--rrd", str(out / "ik.rrd")]) == 0
+    mot = out / "walk_ik.mot"
+    assert main(["so", "default", "--ik", str(mot), "--loads", str(s["loads"]), "-o", str(out / "so"),
+                 "--rrd", str(out / "so.rrd")]) == 0
+    cfg = tmp_path / "scale.toml"
+    cfg.write_text('[[measurement]]\nname = "femur"\npairs = [["RTRO", "RKNE"]]\nbodies = ["femur_r"]\n'
+                   '[placement]\napply = false\n')
+    assert main(["scale", "default", str(s["static"]), "--mass", "19.4", "--config", str(cfg),
+                 "-o", str(out / "scaled"), "--rrd", str(out / "scale.rrd")]) == 0
+    assert main(["knee", "passive", "default", "-o", str(out / "knee"), "--start", "0", "--stop", "20",
+                 "--step", "10", "--rrd", str(out / "knee.rrd")]) == 0
+    capsys.readouterr()
+    ik_rec = read_recording(out / "ik.rrd")
+    assert any("markers" in k for k in ik_rec) and any("femur" in k for k in ik_rec)
+    so_rec = read_recording(out / "so.rrd")
+    assert any("muscle" in k for k in so_rec)
+    knee_rec = read_recording(out / "knee.rrd")
+    assert any("ligament" in k for k in knee_rec)
+    assert read_recording(out / "scale.rrd")
