@@ -252,3 +252,16 @@ def test_contact_gaps_signed_offset(tmp_path):
     assert np.isnan(g[2, 0])
     with pytest.raises(ModelError, match="contact meshes"):
         ex.contact_gaps(SimpleNamespace(meta={"contact": {"meshes": meshes[:1]}}), T, T)
+
+
+def test_default_model_tone_reaches_every_vastus_unit_and_pf_force_is_summed():
+    from readysim_mj.knee.experiments import passive_flexion, quad_tone_forces
+    from readysim_mj.mjcf.default_model import load_default
+
+    pkg = load_default()
+    tone = quad_tone_forces(pkg, 100.0)
+    assert {"vasmed_s_r", "vasmed_m_r", "vasmed_i_r", "vaslat_s_r", "vaslat_i_r", "recfem_r"} <= set(tone)
+    assert sum(tone.values()) == pytest.approx(100.0)
+    sw = passive_flexion(pkg, np.array([20.0, 40.0]), quad_tone=100.0)
+    assert np.all(np.isfinite(sw.pf_force)) and np.all(sw.pf_force > 0)
+    assert np.all(np.isfinite(sw.tf_medial)) and np.all(sw.tf_medial > 0)

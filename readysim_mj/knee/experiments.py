@@ -76,9 +76,19 @@ __all__ = [
 
 
 def quad_tone_forces(pkg, total: float, muscles: Sequence[str] = QUADRICEPS) -> dict[str, float]:
-    """``total`` [N] shared over ``muscles`` by max isometric force (those the package has)."""
+    """``total`` [N] shared over ``muscles`` by max isometric force (those the package has).
+
+    A name the package lacks stands for its multi-unit parts: ``vasmed_r`` -> ``vasmed_s_r``,
+    ``vasmed_m_r``, ``vasmed_i_r`` (the built-in model's Table 3.1 units)."""
     mus = {m["name"]: m for m in pkg.meta.get("muscles", [])}
-    names = [n for n in muscles if n in mus]
+    names: list[str] = []
+    for n in muscles:
+        if n in mus:
+            names.append(n)
+        elif "_" in n:
+            stem, side = n.rsplit("_", 1)
+            names += [m for m in mus if m.startswith(stem + "_") and m.endswith("_" + side)
+                      and m not in names]
     if not names or total <= 0:
         return {}
     f = np.array([float(mus[n]["max_isometric_force"]) for n in names])
@@ -163,8 +173,19 @@ def _sweep(pkg, poses: list[dict[str, float]], loads_of, init=None) -> list[Equi
 
 
 def _contact(e: Equilibrium, name: str, attr: str) -> float:
+    """One contact's ``attr``; a model without ``tf_contact``/``pf_contact`` (the built-in
+    model's per-compartment pairs ``tf_medial``, ``pf_condyle_lateral`` ...) sums its pairs
+    with the same prefix (``magnitude``: of the summed force vector)."""
     c = e.contacts.get(name)
-    return float(getattr(c, attr)) if c is not None else float("nan")
+    if c is not None:
+        return float(getattr(c, attr))
+    prefix = name.split("_", 1)[0] + "_"
+    parts = [v for k, v in e.contacts.items() if k.startswith(prefix)]
+    if not parts:
+        return float("nan")
+    if attr == "magnitude":
+        return float(np.linalg.norm(np.sum([p.total for p in parts], axis=0)))
+    return float(sum(float(getattr(p, attr)) for p in parts))
 
 
 def passive_flexion(
