@@ -359,25 +359,38 @@ def _cmd_muscles_chapter3(args: argparse.Namespace) -> int:
     return cli_chapter3(args)
 
 
-def _cmd_gap_twin(args: argparse.Namespace) -> int:
-    """Build a withheld-effect twin on a package (default: the built-in model) and diagnose it."""
-    from readysim_mj.gap.attribution import diagnose
-    from readysim_mj.gap.report import summary_sentences, write_report
-    from readysim_mj.gap.twins import NoiseSpec, make_twin, parse_effect_spec
-    from readysim_mj.mjcf.default_model import load_default
+def _gap_twin_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--package", default="default", help="package folder or 'default' (built-in model)")
+    p.add_argument("--effect", action="append", metavar="NAME=MAGNITUDE",
+                   help="withheld effect (repeatable; NAME.param=VALUE sets one parameter)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--marker-mm", type=float, default=2.0, help="marker noise sd (mm)")
+    p.add_argument("--kin-deg", type=float, default=0.5, help="knee rotation noise sd (deg)")
+    p.add_argument("--kin-mm", type=float, default=0.5, help="knee translation noise sd (mm)")
+    p.add_argument("--force-pct", type=float, default=5.0, help="torque/activation noise (%% of RMS)")
+    p.add_argument("--frames-per-cycle", type=int, default=40)
+    p.add_argument("--diagnose", action="store_true", help="also diagnose it into OUT/diagnosis")
+    p.add_argument("-o", "--out", required=True, help="twin folder to write")
 
-    pkg = load_default() if args.package in (None, "default") else _load_package_or_convert(Path(args.package))
-    effects = parse_effect_spec(args.effect or [])
-    noise = NoiseSpec(marker_mm=args.marker_mm, kin_deg=args.kin_deg, kin_mm=args.kin_mm, force_pct=args.force_pct)
-    twin = make_twin(pkg, effects, noise=noise, seed=args.seed)
-    diag = diagnose(twin.inputs, twin.measurement, twin.train, twin.test)
-    paths = write_report(diag, twin.measurement, Path(args.out))
-    print(f"twin with {', '.join(effects) or 'nothing'} withheld (seed {args.seed}); diagnosis with the baseline model:")
-    for line in summary_sentences(diag):
-        print("  " + line)
-    for p in paths.values():
-        print(f"wrote {p}")
-    return 0
+
+def _gap_diagnose_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("twin", help="a folder written by 'gap twin'")
+    p.add_argument("--package", default=None, help="baseline package (default: the one the twin names)")
+    p.add_argument("--effects", default=None, help="comma-separated candidate effects (default: all)")
+    p.add_argument("--workers", type=int, default=1, help="processes for screening and fits")
+    p.add_argument("-o", "--out", required=True, help="report folder")
+
+
+def _cmd_gap_twin(args: argparse.Namespace) -> int:
+    from readysim_mj.gap.cli import cli_gap_twin
+
+    return cli_gap_twin(args)
+
+
+def _cmd_gap_diagnose(args: argparse.Namespace) -> int:
+    from readysim_mj.gap.cli import cli_gap_diagnose
+
+    return cli_gap_diagnose(args)
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
@@ -540,18 +553,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     pg = sub.add_parser("gap", help="sim-to-real gap diagnosis")
     gap_sub = pg.add_subparsers(dest="gap_verb", metavar="GAP_VERB", required=True)
-    pgt = gap_sub.add_parser("twin", help="build 'measured' data with effects withheld from the model, then "
-                             "diagnose it with the baseline model (twin + diagnose in one run)")
-    pgt.add_argument("--package", default="default", help="package folder, .osim or 'default'")
-    pgt.add_argument("--effect", action="append", metavar="NAME=MAGNITUDE",
-                     help="withheld effect (repeatable; NAME.param=VALUE sets one parameter)")
-    pgt.add_argument("--seed", type=int, default=0)
-    pgt.add_argument("--marker-mm", type=float, default=2.0)
-    pgt.add_argument("--kin-deg", type=float, default=0.5)
-    pgt.add_argument("--kin-mm", type=float, default=0.5)
-    pgt.add_argument("--force-pct", type=float, default=5.0)
-    pgt.add_argument("-o", "--out", required=True, help="report folder")
+    pgt = gap_sub.add_parser("twin", help="write 'measured' data of a richer model with effects withheld "
+                             "(--diagnose: also diagnose it with the baseline model)")
+    _gap_twin_arguments(pgt)
     pgt.set_defaults(func=_cmd_gap_twin)
+    pgd = gap_sub.add_parser("diagnose", help="diagnose a saved twin (or measurement) with the baseline model")
+    _gap_diagnose_arguments(pgd)
+    pgd.set_defaults(func=_cmd_gap_diagnose)
 
     pw = sub.add_parser("view", help="open a .rrd recording in the rerun viewer (needs a desktop)")
     pw.add_argument("file", help="recording (.rrd)")

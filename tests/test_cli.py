@@ -50,7 +50,7 @@ def test_every_verb_has_working_help(capsys):
     import pytest
 
     for argv in (["inspect"], ["convert"], ["ik"], ["ik", "accuracy"], ["ik-accuracy"], ["scale"], ["so"],
-                 ["knee", "calibrate"], ["knee", "passive"], ["compare", "dissertation"], ["compare", "abaqus"], ["run"], ["muscles", "fit"], ["gap", "twin"], ["view"], ["demo"], ["validate"], ["bench"]):
+                 ["knee", "calibrate"], ["knee", "passive"], ["compare", "dissertation"], ["compare", "abaqus"], ["run"], ["muscles", "fit"], ["muscles", "calibrate"], ["muscles", "chapter3"], ["gap", "twin"], ["gap", "diagnose"], ["view"], ["demo"], ["validate"], ["bench"]):
         with pytest.raises(SystemExit) as e:
             main([*argv, "--help"])
         assert e.value.code == 0, argv

@@ -107,14 +107,15 @@ def test_effects_edit_copies_not_the_baseline(pkg):
 
 
 def test_twin_noise_is_seeded(pkg):
-    a = make_twin(pkg, {}, seed=4, frames_per_cycle=12)
-    b = make_twin(pkg, {}, seed=4, frames_per_cycle=12)
-    c = make_twin(pkg, {}, seed=5, frames_per_cycle=12)
+    a = make_twin(pkg, {}, seed=4, frames_per_cycle=6)
+    b = make_twin(pkg, {}, seed=4, frames_per_cycle=6)
+    c = make_twin(pkg, {}, seed=5, frames_per_cycle=6)
     va, vb, vc = (x.measurement.channels["marker"].values for x in (a, b, c))
     assert np.array_equal(va, vb) and not np.array_equal(va, vc)
     assert not np.any(a.train & a.test) and a.train.any() and a.test.any()
 
 
+@pytest.mark.slow
 def test_diagnose_finds_withheld_cop_offset_and_writes_report(pkg, tmp_path):
     twin = make_twin(pkg, parse_effect_spec(["cop_offset=0.03"]), seed=2, frames_per_cycle=20)
     names = ["cop_offset", "muscle_strength", "coactivation_floor", "segment_mass_inertia"]
@@ -133,6 +134,7 @@ def test_diagnose_finds_withheld_cop_offset_and_writes_report(pkg, tmp_path):
     assert paths["gap_map"].stat().st_size > 0
 
 
+@pytest.mark.slow
 def test_diagnose_null_twin_claims_nothing(pkg):
     twin = make_twin(pkg, {}, seed=3, frames_per_cycle=20)
     diag = diagnose(twin.inputs, twin.measurement, twin.train, twin.test,
@@ -141,3 +143,79 @@ def test_diagnose_null_twin_claims_nothing(pkg):
     assert all(not f.claimed for f in diag.fits)
     with pytest.raises(ReadySimError):
         diagnose(twin.inputs, twin.measurement, twin.train, twin.train)
+
+
+def test_twin_written_to_disk_and_read_back(pkg, tmp_path):
+    from readysim_mj.cli import build_parser
+    from readysim_mj.errors import FormatError
+    from readysim_mj.gap.cli import cli_gap_twin
+    from readysim_mj.gap.store import load_measurement, load_twin
+
+    a = build_parser().parse_args(["gap", "twin", "--effect", "cop_offset=0.03", "--effect", "coactivation_floor.floor=0.02",
+                      "--seed", "11", "--frames-per-cycle", "8", "-o", str(tmp_path / "twin")])
+    assert cli_gap_twin(a) == 0
+    tw = load_twin(tmp_path / "twin", package=pkg)
+    assert set(tw.truth) == {"cop_offset", "coactivation_floor"}
+    assert np.allclose(tw.truth["cop_offset"], [0.03, 0.015])
+    ref = make_twin(pkg, parse_effect_spec(["cop_offset=0.03", "coactivation_floor.floor=0.02"]), seed=11,
+                    frames_per_cycle=8)
+    for g, cs in ref.measurement.channels.items():
+        assert np.allclose(tw.measurement.channels[g].values, cs.values), g
+    assert np.array_equal(tw.train, ref.train)
+    assert np.allclose(tw.inputs.loads.point, ref.inputs.loads.point)
+    assert np.allclose(tw.inputs.markers, ref.inputs.markers)
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "measurement.json").write_text("{not json")
+    with pytest.raises(FormatError):
+        load_measurement(bad)
+    with pytest.raises(ReadySimError):
+        load_twin(tmp_path / "nowhere")
+
+
+@pytest.mark.slow
+def test_cli_diagnose_runs_on_a_saved_twin(pkg, tmp_path):
+    from readysim_mj.cli import build_parser
+    from readysim_mj.gap.cli import cli_gap_diagnose, cli_gap_twin
+
+    p = build_parser()
+    assert cli_gap_twin(p.parse_args(["gap", "twin", "--effect", "cop_offset=0.03", "--seed", "11",
+                                      "--frames-per-cycle", "12", "-o", str(tmp_path / "twin")])) == 0
+    b = p.parse_args(["gap", "diagnose", str(tmp_path / "twin"), "--effects", "cop_offset,muscle_strength",
+                      "--workers", "2", "-o", str(tmp_path / "rep")])
+    assert cli_gap_diagnose(b) == 0
+    score = json.loads((tmp_path / "rep" / "twin_score.json").read_text())
+    assert score["withheld"] == "cop_offset" and score["top"] == "cop_offset"
+    assert json.loads((tmp_path / "rep" / "diagnosis.json").read_text())["ranking"]
+
+
+def test_table_effects_and_switches_in_diagnose():
+    from readysim_mj.gap.tables import (
+        TableInputs,
+        covariate_effect,
+        offset_effect,
+        switch_effect,
+        table_runner,
+    )
+
+    rng = np.random.default_rng(0)
+    n = 120
+    x = np.linspace(-1, 1, n)
+    truth = np.column_stack([np.sin(3 * x), np.cos(2 * x)])
+    meas = truth + np.array([0.5, 0.0]) + rng.normal(size=(n, 2)) * 0.05
+    base_vals = truth + 0.4 * x[:, None] * np.array([0.0, 1.0])  # a shape error in column b
+    base = {"k": _cs("k", "ab", base_vals, [np.nan, np.nan])}
+    m = Measurement(np.arange(n, dtype=float), {"k": _cs("k", "ab", meas, [0.05, 0.05])}, {})
+    inp = TableInputs(base, {"x": x})
+    sw = switch_effect("fixed_shape", "knee_deformability", "the true shape", base, {"k": truth})
+    off = offset_effect("offset", "marker_misplacement", "constant", base, "k", [2.0, 2.0])
+    cov = covariate_effect("slope", "soft_tissue_artefact", "linear in x", base, "k", "x", [1.0, 1.0])
+    out = table_runner(sw.apply(off.apply(inp, np.array([0.5, 0.0])), np.zeros(0)))
+    assert np.allclose(out.channels["k"].values, truth + [0.5, 0.0])
+    train = np.arange(n) % 2 == 0
+    diag = diagnose(inp, m, train, ~train, effects=[sw, off, cov], runner=table_runner, max_fit=3)
+    fits = {f.effects[0]: f for f in diag.fits}
+    assert fits["offset"].params[0] == pytest.approx(0.5, abs=0.03)
+    assert fits["fixed_shape"].params.size == 0 and fits["fixed_shape"].shrink > 0
+    assert diag.selected is not None and set(diag.selected.effects) >= {"offset"}
+    assert diag.selected.shrink > 0.9

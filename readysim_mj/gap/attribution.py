@@ -27,7 +27,8 @@ Residuals r = (pred - meas) / sigma on the training frames, each channel group w
 from __future__ import annotations
 
 import time as _time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -107,14 +108,22 @@ class Problem:
     test: np.ndarray
     base: RunOutput | None = None
     evaluations: int = 0
+    runner: Callable[..., Any] | None = None
+
+    def run_base(self) -> Any:
+        """The baseline run (``runner(inputs, start=None, reuse=None)`` when one is given)."""
+        return (run_pipeline(self.inputs) if self.runner is None
+                else self.runner(self.inputs, start=None, reuse=None))
 
     def run(self, effects: Sequence[Effect], params: np.ndarray) -> RunOutput:
         inp, k = self.inputs, 0
         for e in effects:
             inp = e.apply(inp, params[k:k + len(e.params)])
             k += len(e.params)
-        start = min((STAGES.index(e.stage) for e in effects), default=len(STAGES) - 1)
         self.evaluations += 1
+        if self.runner is not None:
+            return self.runner(inp, start=tuple(e.stage for e in effects), reuse=self.base)
+        start = min((STAGES.index(e.stage) for e in effects), default=len(STAGES) - 1)
         return run_pipeline(inp, start=STAGES[start], reuse=self.base)
 
     def residual(self, out: RunOutput, mask: np.ndarray, weighted: bool = True) -> np.ndarray:
@@ -176,9 +185,14 @@ def screen(prob: Problem, effects: Sequence[Effect]) -> list[Screen]:
     out = []
     for e in effects:
         t0 = _time.perf_counter()
-        J = _jac(prob, [e], e.off, r0, e.lo, e.hi, 0.05)
-        dp = _gn_step(J, r0, e.off, e.lo, e.hi)
-        delta = J @ dp
+        if not e.params:  # a switch (a model choice without parameters): its actual change
+            o1 = _safe_run(prob, [e], e.off)
+            dp = np.zeros(0)
+            delta = (prob.residual(o1, prob.train) - r0) if o1 is not None else np.zeros_like(r0)
+        else:
+            J = _jac(prob, [e], e.off, r0, e.lo, e.hi, 0.05)
+            dp = _gn_step(J, r0, e.off, e.lo, e.hi)
+            delta = J @ dp
         gain = (r0 @ r0 - (r0 + delta) @ (r0 + delta)) / max(r0 @ r0, 1e-30)
         out.append(Screen(e.name, float(gain), dp, delta, _time.perf_counter() - t0))
     return out
@@ -213,6 +227,10 @@ def fit_effects(prob: Problem, effects: Sequence[Effect], x0: np.ndarray | None 
     cost0 = float(prob.residual(prob.base, prob.train) @ prob.residual(prob.base, prob.train))
     lam = 1e-3
     J = np.zeros((r.size, p.size))
+    if p.size == 0:  # a switch: nothing to fit
+        out = prob.run(effects, p)
+        r = prob.residual(out, prob.train)
+        max_iter = 0
     for _ in range(max_iter):
         J = _jac(prob, effects, p, r, lo, hi, 0.02)
         improved = False
@@ -237,6 +255,8 @@ def fit_effects(prob: Problem, effects: Sequence[Effect], x0: np.ndarray | None 
     w = np.divide(r, raw, out=np.zeros_like(r), where=np.abs(raw) > 1e-15)
     A = J.T @ J
     try:
+        if p.size == 0:
+            raise np.linalg.LinAlgError
         Ai = np.linalg.pinv(A)
         cov = Ai @ (J.T @ (J * (w * w)[:, None])) @ Ai
         cov *= max(1.0, float(np.mean(raw * raw)))
@@ -293,26 +313,65 @@ def _confusable(screens: Sequence[Screen], prob: Problem, effects: dict[str, Eff
     return out
 
 
-def diagnose(inputs: RunInputs, measured: Measurement, train: np.ndarray, test: np.ndarray,
+_POOL_PROBLEM: Problem | None = None
+_POOL_EFFECTS: dict[str, Effect] = {}
+
+
+def _pool_init(prob: Problem, effects: dict[str, Effect]) -> None:
+    global _POOL_PROBLEM, _POOL_EFFECTS
+    _POOL_PROBLEM, _POOL_EFFECTS = prob, effects
+
+
+def _pool_screen(name: str) -> Screen:
+    assert _POOL_PROBLEM is not None
+    return screen(_POOL_PROBLEM, [_POOL_EFFECTS[name]])[0]
+
+
+def _pool_fit(name: str) -> tuple[Fit, int]:
+    assert _POOL_PROBLEM is not None
+    ev = _POOL_PROBLEM.evaluations
+    f = fit_effects(_POOL_PROBLEM, [_POOL_EFFECTS[name]])
+    return f, _POOL_PROBLEM.evaluations - ev
+
+
+def _map(prob: Problem, by_name: dict[str, Effect], fn: Callable, names: list[str],
+         workers: int) -> list:
+    """``fn`` over effect ``names``: serially, or over a process pool of ``workers`` (each
+    worker gets the problem once; model, baseline run and effects must pickle)."""
+    if workers <= 1 or len(names) < 2:
+        _pool_init(prob, by_name)
+        return [fn(n) for n in names]
+    with ProcessPoolExecutor(max_workers=min(workers, len(names)), initializer=_pool_init,
+                             initargs=(prob, by_name)) as ex:
+        return list(ex.map(fn, names))
+
+
+def diagnose(inputs: Any, measured: Measurement, train: np.ndarray, test: np.ndarray,
              effect_names: Sequence[str] | None = None, max_fit: int = 5,
-             max_select: int = 3) -> Diagnosis:
-    """Gap, screening, fits, held-out ranking, confusable pairs and forward selection."""
+             max_select: int = 3, *, effects: Sequence[Effect] | None = None,
+             runner: Callable[..., Any] | None = None, workers: int = 1) -> Diagnosis:
+    """Gap, screening, fits, held-out ranking, confusable pairs and forward selection.
+
+    ``effects``: the candidates (default: the registered ones available on ``inputs``, or
+    those named); ``runner(inputs, start=, reuse=)``: the run when it is not the gait pipeline
+    (a table-level case: anything returning an object with ``channels``); ``workers``: screening
+    and single-effect fits over a process pool."""
     t0 = _time.perf_counter()
     train, test = np.asarray(train, bool), np.asarray(test, bool)
     if not train.any() or not test.any() or np.any(train & test):
         raise ReadySimError("diagnose: training and held-out frames must be non-empty and disjoint")
-    prob = Problem(inputs, measured, train, test)
-    prob.base = run_pipeline(inputs)
+    prob = Problem(inputs, measured, train, test, runner=runner)
+    prob.base = prob.run_base()
     g_test, _ = prob.gap(prob.base, test)
     _, ex_all = prob.gap(prob.base, np.ones(measured.n, bool))
-    effs = candidates(inputs, effect_names)
+    effs = list(effects) if effects is not None else candidates(inputs, effect_names)
     by_name = {e.name: e for e in effs}
-    scr = screen(prob, effs)
+    scr = _map(prob, by_name, _pool_screen, [e.name for e in effs], workers)
     order = sorted(scr, key=lambda s: -s.predicted_gain)
     fits = []
-    for s in order[:max_fit]:
-        e = by_name[s.effect]
-        fits.append(fit_effects(prob, [e]))
+    for f, ev in _map(prob, by_name, _pool_fit, [s.effect for s in order[:max_fit]], workers):
+        fits.append(f)
+        prob.evaluations += ev if workers > 1 else 0
     ranking = sorted(fits, key=lambda f: -f.score)
     claimed = [f for f in ranking if f.claimed]
     selected = claimed[0] if claimed else None

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -24,7 +25,7 @@ from readysim_mj.gap.channels import ChannelSet, Measurement
 from readysim_mj.gap.effects import get_effect, params_from_spec
 from readysim_mj.gap.pipeline import RunInputs, make_inputs, run_pipeline
 
-__all__ = ["NoiseSpec", "Twin", "parse_effect_spec", "synthetic_trial", "make_twin"]
+__all__ = ["NoiseSpec", "Twin", "parse_effect_spec", "synthetic_trial", "make_twin", "score_twin"]
 
 
 @dataclass(frozen=True)
@@ -167,3 +168,29 @@ def make_twin(pkg, effects: Mapping[str, np.ndarray], noise: NoiseSpec | None = 
     base = make_inputs(pkg, t, xyz, meas_loads, base_true.marker_names)
     return Twin(measurement=meas, inputs=base, truth={k: np.asarray(v, float) for k, v in effects.items()},
                 train=cyc == 0, test=cyc == 1, seed=seed, noise=noise)
+
+
+def score_twin(twin: Any, diag: Any) -> dict[str, Any]:
+    """Per-twin scores: top1, localization, shrink, false positive, parameter recovery."""
+    truth = set(twin.truth)
+    sel = diag.selected
+    top = sel.effects[0] if sel is not None else None
+    worst = max(diag.baseline_gap_all.items(), key=lambda kv: kv[1] if np.isfinite(kv[1]) else -1)[0]
+    row: dict[str, Any] = {"withheld": "+".join(sorted(truth)) or "none", "top": top or "none",
+                           "top_channel": worst, "shrink": sel.shrink if sel else 0.0,
+                           "gap": diag.baseline_gap_test, "seconds": diag.seconds}
+    if not truth:
+        row.update(false_positive=sel is not None)
+        return row
+    row["top1"] = top in truth
+    row["localized"] = any(get_effect(e).moves(worst) for e in truth)
+    if len(truth) == 1 and top in truth:
+        e = get_effect(top)
+        p = sel.split([get_effect(n) for n in sel.effects])[top]
+        pt = twin.truth[top]
+        row["param_rel_err"] = float(np.linalg.norm(p - pt) / max(np.linalg.norm(pt - e.off), 1e-12))
+        f1 = next(f for f in diag.fits if f.effects == (top,))
+        row["shrink"] = f1.shrink
+    elif len(truth) == 1:
+        row["param_rel_err"] = 1.0
+    return row
