@@ -204,12 +204,7 @@ def so(model: Any, kinematics: Any, external_loads: Any = None, *, mode: str = "
     idr = inverse_dynamics(pkg, kin, loads)
     res = static_optimization(pkg, kin, idr, reserves=reserves,
                               settings=SOSettings(cost=cost, exponent=exponent, mode=mode))
-    q = _full_q(pkg, kin)
-    if mode == "deformable":  # knee loads at the solved secondary pose
-        cmap = pkg.coordinate_map()
-        for j, c in enumerate(res.secondary_names):
-            if c in cmap.coordinates:
-                q[:, cmap.index(c)] = res.secondary[:, j]
+    q = res.solved_q(pkg.coordinate_map().coordinates, _full_q(pkg, kin))  # knee loads at the solved pose
     kn = _knee_loads(pkg, kin.time, pkg.coordinate_map().qpos(q), show_progress=False) \
         if knee_loads else None
     return StaticOptimization(result=res, kinematics=kin, loads=loads, inverse_dynamics=idr, knee=kn, mode=mode)

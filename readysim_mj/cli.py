@@ -219,10 +219,7 @@ def _cmd_so(args: argparse.Namespace) -> int:
     if args.rrd:
         from readysim_mj.viz import RecordFrames, record
 
-        q = np.array(kin.q, float)
-        for j, c in enumerate(res.secondary_names if args.mode == "deformable" else ()):
-            if c in kin.coordinates:  # the solved secondary pose
-                q[:, kin.coordinates.index(c)] = res.secondary[:, j]
+        q = res.solved_q(kin.coordinates, kin.q)
         lig = args.mode == "deformable" and len(res.ligament_names) > 0
         frames = RecordFrames(time=res.time, q=q, coordinates=tuple(kin.coordinates),
                               muscles=tuple(res.muscle_names), activations=res.activation,
@@ -474,7 +471,7 @@ def build_parser() -> argparse.ArgumentParser:
     po.add_argument("--time", nargs=2, metavar=("START", "END"))
     po.add_argument("--step", type=int, default=1, help="keep every STEP-th frame")
     po.add_argument("--executor", default="serial",
-                    help="deformable frames: serial, pool, dask (local cluster) or dask://HOST:PORT")
+                    help="deformable frames: serial, process (a local pool), dask (local cluster) or dask://HOST:PORT")
     po.add_argument("--workers", type=int, default=None, help="pool / local Dask workers")
     po.add_argument("--resume", action="store_true",
                     help="deformable: continue a killed run from its per-frame checkpoints")

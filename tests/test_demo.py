@@ -160,5 +160,5 @@ def test_demo_end_to_end(tmp_path, capsys):
     assert s["so_converged_fraction"] == 1.0
     assert max(s["angle_rmse_deg"].values()) < 2.0
     assert all(abs(v - demo.SUBJECT_SCALE) < 0.02 for v in s["scale_factors"].values())
-    assert len(s["figures"]) == 5 and all((tmp_path / "demo" / "run" / "figures").glob("*.png"))
+    assert len(s["figures"]) == 5 and len(list((tmp_path / "demo" / "run" / "figures").glob("*.png"))) == 5
     assert s["recording"].endswith(".rrd") and s["recording"] in out and s["report"] in out

@@ -238,9 +238,3 @@ def validate_so_etibia(ctx: CheckContext) -> CheckResult:
         *ANCHORS,
     ]
     return CheckResult(metrics=metrics, thresholds=thresholds, notes=notes, tables=tables)
-
-
-def cli_etibia_args(parser: Any) -> None:  # pragma: no cover - wiring helper for the lead
-    """No extra CLI arguments: `readysim-mj validate so-etibia --model DM [--quick] [--option
-    package=DIR] [--option deformable_step=N]`."""
-    return None

@@ -820,12 +820,7 @@ def _run_trial(cfg: PipelineConfig, pkg: Any, pkg_key: str, tc: TrialConfig, out
         knee = _load_npz(KneeLoads, kn_npz)
     else:
         state.start(f"knee/{tc.name}", kn_key)
-        q_full = _full_q(pkg, kin)
-        if getattr(so, "mode", "rigid") == "deformable":  # at the solved secondary pose
-            cmap = pkg.coordinate_map()
-            for j, c in enumerate(so.secondary_names):
-                if c in cmap.coordinates:
-                    q_full[:, cmap.index(c)] = so.secondary[:, j]
+        q_full = so.solved_q(pkg.coordinate_map().coordinates, _full_q(pkg, kin))  # the solved pose
         knee = knee_loads(pkg, kin.time, pkg.coordinate_map().qpos(q_full))
         _write_knee_csv(knee, tdir / "knee_loads.csv")
         _save_npz(knee, kn_npz)

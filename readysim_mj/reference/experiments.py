@@ -367,9 +367,11 @@ def ch5_knee_kinematics(recs: dict[str, Record], res: ResultsFolder) -> list[Rep
                 and parts[4] == "GAIT" and parts[2] in CH5_MODES:
             v = nr(parts[2], parts[3])
             if v is not None:
-                out.append(_rep(r, v, None, f"DM gait og3-og6, mode {CH5_MODES[parts[2]]}"
-                                + (", mean offset removed" if parts[3] in ("AP", "SI", "ML") else "")
-                                + f"; {src}", wall))
+                raw = res.metric("ik-fluoro", f"mean_{CH5_MODES[parts[2]]}_{parts[3]}_nrmse")
+                off = (f", mean offset removed (with it: {raw:.3g})" if raw is not None else
+                       ", mean offset removed") if parts[3] in ("AP", "SI", "ML") else ""
+                out.append(_rep(r, v, None, f"DM gait og3-og6, mode {CH5_MODES[parts[2]]}{off}; {src}",
+                                wall))
     markers = ("6DOF", "3DOF", "1DOFSP")
     vals = {(m, d): nr(m, d) for m in markers for d in ("FE", "VV", "IE", "AP", "SI", "ML")}
     if any(v is None for v in vals.values()):

@@ -273,6 +273,18 @@ class SOResult:
         w = self.body_weight_n
         return a / w if np.isfinite(w) and w > 0 else np.full_like(a, np.nan)
 
+    def solved_q(self, coordinates: Sequence[str], q: np.ndarray) -> np.ndarray:
+        """``q`` (n, len(coordinates)) with the solved secondary coordinates put in (deformable
+        mode; a rigid result returns a copy of ``q``)."""
+        out = np.array(q, float, copy=True)
+        if self.mode != "deformable":
+            return out
+        idx = {c: j for j, c in enumerate(coordinates)}
+        for j, c in enumerate(self.secondary_names):
+            if c in idx:
+                out[:, idx[c]] = self.secondary[:, j]
+        return out
+
     @property
     def tf_total_bw(self) -> np.ndarray:
         return self._bw(self.tf_total_n)
