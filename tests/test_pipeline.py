@@ -448,3 +448,39 @@ def test_knee_mode_variant_runs_through_the_frame_executor(tmp_path):
     tx = ik.coordinate("knee_tx_r")
     assert np.ptp(tx) > 0  # follows flexion through the spline
     assert (tmp_path / "run" / "trials" / "walk" / "ik_meta_spline.json").is_file()
+
+
+def test_measured_contact_on_the_gait_cycle_time_axis(tmp_path):
+    """A measured TF force (eTibia layout, % of the right gait cycle) mapped onto the trial's
+    time axis by the plates' heel strikes, in BW, keyed by our TF pair; bad names are clear."""
+    from types import SimpleNamespace
+
+    from readysim_mj.errors import ReadySimError
+    from readysim_mj.io.table import Table, write_table
+    from readysim_mj.pipeline.config import TrialConfig
+    from readysim_mj.pipeline.run import _measured_contact
+
+    tg = np.arange(0, 2.0, 1 / 200.0)
+    fy = np.where(((tg > 0.2) & (tg < 0.8)) | ((tg > 1.2) & (tg < 1.8)), 500.0, 0.0)
+    cols = ["time", "ground_force_vx", "ground_force_vy", "ground_force_vz", "ground_force_px",
+            "ground_force_py", "ground_force_pz", "ground_torque_x", "ground_torque_y", "ground_torque_z"]
+    data = np.zeros((tg.shape[0], len(cols)))
+    data[:, 0], data[:, 2] = tg, fy
+    write_table(Table(columns=cols, data=data, header={"name": "g"}), tmp_path / "g_grf.mot")
+    (tmp_path / "loads.xml").write_text(EXT_LOADS.format(datafile="g_grf.mot"), encoding="utf-8")
+    pct = np.arange(101.0)
+    rows = ["pct,X_walk_F_medial,X_walk_F_lateral,X_walk_F_total"] + [
+        f"{p},{60 + p},{40.0},{100 + p}" for p in pct]
+    (tmp_path / "et.csv").write_text("\n".join(rows) + "\n")
+    tc = TrialConfig(name="walk", markers=tmp_path / "w.trc", loads=tmp_path / "loads.xml",
+                     measured_contact=tmp_path / "et.csv", measured_trial="walk")
+    knee = SimpleNamespace(contact_names=("pf_contact", "tf_contact"), body_weight_n=200.0)
+    got = _measured_contact(tc, knee, np.linspace(0.0, 1.99, 100))
+    assert set(got) == {"tf_contact"}
+    t, bw = got["tf_contact"]
+    assert t[0] == pytest.approx(0.2, abs=0.01) and t[-1] == pytest.approx(1.2, abs=0.01)
+    assert bw[50] == pytest.approx(150.0 / 200.0)
+    with pytest.raises(ReadySimError, match="measured_trial 'run'"):
+        _measured_contact(TrialConfig(name="walk", markers=tc.markers, loads=tc.loads,
+                                      measured_contact=tc.measured_contact, measured_trial="run"),
+                          knee, np.linspace(0.0, 1.99, 100))

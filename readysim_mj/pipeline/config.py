@@ -31,6 +31,8 @@ Layout (every path relative to the config file; lengths m, mass kg, time s)::
     markers = "walk.trc"
     loads = "walk_ext_loads.xml" # optional: OpenSim ExternalLoads (force plates)
     time_range = [0.5, 1.5]      # optional
+    measured_contact = "etibia.csv"  # optional: measured TF force (eTibia layout), shown in the recording
+    measured_trial = "og3"       # with measured_contact: the trial's name in that file
 
     [ik]
     knee = "model"               # knee mode: "model" (the model's own coordinates, all fitted)
@@ -148,12 +150,17 @@ class ScaleStageConfig:
 
 @dataclass(frozen=True)
 class TrialConfig:
-    """A dynamic trial: markers (TRC), loads (ExternalLoads XML or None), time_range (s)."""
+    """A dynamic trial: markers (TRC), loads (ExternalLoads XML or None), time_range (s);
+    measured_contact: a measured tibiofemoral contact force over the right gait cycle (the
+    eTibia CSV layout, :func:`readysim_mj.so.etibia.read_etibia`) with ``measured_trial``, its
+    column prefix: drawn beside ours in the recording, never used by the computation."""
 
     name: str
     markers: Path
     loads: Path | None = None
     time_range: tuple[float, float] | None = None
+    measured_contact: Path | None = None
+    measured_trial: str | None = None
 
 
 @dataclass(frozen=True)
@@ -429,8 +436,14 @@ def _trials(doc: Mapping[str, Any], path: Path | None, base: Path) -> tuple[Tria
         if name in names:
             raise r.fail("name", name, "a name no other trial has")
         names.add(name)
+        measured = r.file("measured_contact")
+        mtrial = r.string("measured_trial", None)
+        if measured is not None and (mtrial is None or r.file("loads") is None):
+            raise r.fail("measured_contact", str(measured), "measured_trial (the trial's name in the "
+                         "file, e.g. \"og3\") and loads (its gait cycle comes from the plates)")
         out.append(TrialConfig(name=name, markers=markers, loads=r.file("loads"),
-                               time_range=r.time_range("time_range")))
+                               time_range=r.time_range("time_range"), measured_contact=measured,
+                               measured_trial=mtrial))
         r.done()
     return tuple(out)
 

@@ -842,13 +842,34 @@ def _run_trial(cfg: PipelineConfig, pkg: Any, pkg_key: str, tc: TrialConfig, out
         if not (resume and state.fresh(f"record/{tc.name}", rec_key, [rec_path])):
             state.start(f"record/{tc.name}", rec_key)
             print(f"{tc.name}: recording {rec_path.name} ...", file=sys.stderr, flush=True)
-            record(pkg, _record_frames(pkg, ik, kin, so, knee, loads, xyz), rec_path)
+            record(pkg, _record_frames(pkg, ik, kin, so, knee, loads, xyz), rec_path,
+                   measured=_measured_contact(tc, knee, kin.time))
             state.done(f"record/{tc.name}", rec_key, time.perf_counter() - t0)
         stage_s["record"] = time.perf_counter() - t0
         files["recording"] = rec_path
     return TrialResult(name=tc.name, ik=ik, kinematics=kin, loads=loads, inverse_dynamics=idr, so=so,
                        knee=knee, marker_xyz=xyz, recording=rec_path, files=files, stage_s=stage_s,
                        notes=tuple(notes))
+
+
+def _measured_contact(tc: TrialConfig, knee: Any, time_s: np.ndarray) -> dict[str, tuple[Any, Any]] | None:
+    """The trial's measured TF contact force (BW) on its gait cycle's time axis, keyed by our
+    first tibiofemoral contact pair, for the recording (None without one)."""
+    if tc.measured_contact is None or tc.loads is None or not knee.contact_names:
+        return None
+    from readysim_mj.io.setup_xml import existing_datafile, read_external_loads
+    from readysim_mj.so.etibia import read_etibia, right_foot_cycle
+
+    meas = read_etibia(tc.measured_contact)
+    if tc.measured_trial not in meas:
+        raise ReadySimError(f"measured_trial {tc.measured_trial!r} is not in the file; it has "
+                            f"{sorted(meas)}", tc.measured_contact)
+    m = meas[tc.measured_trial]
+    t0, t1 = right_foot_cycle(existing_datafile(read_external_loads(tc.loads)), tc.loads,
+                              within=(float(time_s[0]), float(time_s[-1])))
+    names = list(knee.contact_names)
+    pair = next((n for n in names if "tf" in n.lower() or "knee" in n.lower()), names[0])
+    return {pair: (t0 + m.pct / 100.0 * (t1 - t0), m.total / knee.body_weight_n)}
 
 
 def check_mode(cfg: PipelineConfig) -> None:
