@@ -369,3 +369,29 @@ def test_slot_overflow_shrinks_the_budget_or_raises(monkeypatch):
     with pytest.raises(SolverError):
         eq._set_active(cull, ctx.model, 0.001)
     eq._CACHE.clear()
+
+
+def test_default_model_contacts_use_the_geoms_form():
+    """The built-in default model's pairs name primitive geoms ("geoms"), not meshes."""
+    from readysim_mj.mjcf.default_model import load_default
+
+    pkg = load_default()
+    e = solve_secondary(pkg, {"knee_flex_r": 0.5}, max_iter=5)
+    names = {p["name"] for p in pkg.meta["contact"]["pairs"]}
+    assert set(e.contacts) == names
+    assert e.contacts["tf_medial"].body == "tibia_proximal_r"
+    assert e.contacts["pf_medial"].body == "patella_r"
+    loaded = [c for c in e.contacts.values() if c.magnitude > 0]
+    assert loaded and all(c.n_contacts >= 1 and np.all(np.isfinite(c.cop)) for c in loaded)
+
+
+def test_balance_by_muscles_not_crossing_the_coordinate_raises():
+    from readysim_mj.knee.equilibrium import MuscleBalance
+    from readysim_mj.mjcf.default_model import load_default
+
+    pkg = load_default()
+    with pytest.raises(ModelError, match="do not cross"):
+        evaluate_residual(pkg, {}, Loads(balance=MuscleBalance("ankle_flex_r", ("glmax1_r",))))
+    # a muscle that crosses it still balances
+    r = evaluate_residual(pkg, {}, Loads(balance=MuscleBalance("ankle_flex_r", ("soleus_r",))))
+    assert np.all(np.isfinite(r))

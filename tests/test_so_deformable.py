@@ -212,3 +212,21 @@ def test_so_healthy_quick(shared_data: Path) -> None:
     assert m["frames"] == 4
     assert 1.0 < m["tf_median_bw_all_frames"] < 8.0 and m["pf_peak_bw_all_frames"] >= 0.0
     assert m["ligament_total_peak_n"] > 0.0
+
+
+def test_equilibrate_and_sqp_agree_and_bad_method_raises() -> None:
+    """The default 'equilibrate' alternation (knee solver + activation QP) and the SQP find the
+    same frame on the slider pendulum; an unknown method is a clear error."""
+    pkg = _slider_pendulum()
+    kin = _kin(2)
+    idr = inverse_dynamics(pkg, kin)
+    dm = deformable_model(pkg, None, SOSettings(mode="deformable"))
+    args = (dm, kin.q[1], kin.qdot[1], idr.generalized_forces[1])
+    a = solve_frame_deformable(*args)
+    b = solve_frame_deformable(*args, method="sqp")
+    assert bool(a["converged"]) and bool(b["converged"]), (a["status"], b["status"])
+    assert float(np.max(np.abs(a["secondary_residual"]))) <= SOSettings().eq_tol_force
+    np.testing.assert_allclose(a["secondary"], b["secondary"], atol=2e-4)
+    np.testing.assert_allclose(a["muscle_force"], b["muscle_force"], rtol=0.05, atol=1.0)
+    with pytest.raises(ReadySimError, match="method"):
+        solve_frame_deformable(*args, method="newton")

@@ -515,6 +515,7 @@ class _Context:
 
 
 _CACHE: dict[tuple, _Context] = {}
+BALANCE_MIN_ARM = 1e-6  # m (or m/rad): a balance group with a smaller moment arm crosses nothing
 
 
 def secondary_names(meta: Mapping[str, Any]) -> tuple[str, ...]:
@@ -669,6 +670,7 @@ class _ResolvedLoads:
     bal_gravity: bool
     gravity: bool
     all_tids: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
+    bal_label: str = ""  # "coordinate (muscles)" of the balance group, for messages
 
 
 def _resolve(ctx: _Context, loads: Loads) -> _ResolvedLoads:
@@ -727,8 +729,11 @@ def _resolve_on(m, muscles: Mapping[str, Any], cmap, loads: Loads) -> _ResolvedL
                          for n in b.muscles])
         bal_w = fmax / fmax.sum()
         bal_grav = b.include_gravity
+    label = (f"{loads.balance.coordinate!r} (muscles {list(loads.balance.muscles)})"
+             if loads.balance is not None else "")
     return _ResolvedLoads(ext, tau, mus_tids, mus_force, act, bal_coord, bal_tids, bal_w, bal_grav,
-                          loads.gravity, np.unique(np.concatenate([mus_tids, bal_tids])).astype(int))
+                          loads.gravity, np.unique(np.concatenate([mus_tids, bal_tids])).astype(int),
+                          label)
 
 
 def _tendon_rows(m, d, tids: np.ndarray) -> np.ndarray:
@@ -761,8 +766,14 @@ def _applied(ctx: _Context | None, m, d, rl: _ResolvedLoads, jmap: np.ndarray) -
             if rl.bal_gravity and rl.gravity:
                 need -= col @ d.qfrc_bias
             arm = rl.bal_w @ (tj[rl.bal_tids] @ col)
-            if abs(arm) > 1e-9:
-                bal = max(0.0, need / arm)
+            if not abs(arm) > BALANCE_MIN_ARM:
+                raise ModelError(
+                    f"muscle balance of {rl.bal_label}: the muscles do not cross the coordinate "
+                    f"(weighted moment arm {arm:.3g} m or m/rad, expected |arm| > "
+                    f"{BALANCE_MIN_ARM:g}); their tendon length does not depend on it, e.g. "
+                    "muscles inserting on a free patella: balance a coordinate they span or "
+                    "give muscle_forces instead")
+            bal = max(0.0, need / arm)
             q -= tj[rl.bal_tids].T @ (rl.bal_w * bal)
     if rl.act is not None and m.na:
         d.act[:] = rl.act
@@ -871,36 +882,64 @@ def evaluate_residual(pkg, coords: Mapping[str, float] | np.ndarray, loads: Load
 # ----------------------------------------------------------------------------- reporting
 
 
+def _pair_sides(ctx: _Context, p: Mapping[str, Any]) -> tuple[set[int], set[int], int]:
+    """(target-side geom ids, casting-side geom ids, reference body id) of a contact pair.
+
+    Two forms of ``meta['contact']['pairs']`` entries: converted packages name contact meshes
+    ("target", "casting": every geom of those meshes), the built-in default model names two
+    primitive geoms ("geoms": [target geom, casting geom]). The reference body is the casting
+    side's (tibia, patella)."""
+    m = ctx.model
+    name = p.get("name", "?")
+    if "target" in p and "casting" in p:
+        idx = {n: i for i, n in enumerate(ctx.mesh_names)}
+        a, b = idx.get(p["target"], -1), idx.get(p["casting"], -1)
+        ga = {int(g) for g in np.flatnonzero(ctx.geom_mesh == a)} if a >= 0 else set()
+        gb = {int(g) for g in np.flatnonzero(ctx.geom_mesh == b)} if b >= 0 else set()
+        return ga, gb, (ctx.mesh_body[b] if b >= 0 else 0)
+    geoms = p.get("geoms")
+    if not isinstance(geoms, (list, tuple)) or len(geoms) != 2:
+        raise ModelError(f"contact pair {name!r}: expected 'target' and 'casting' mesh names or "
+                         f"'geoms' [target geom, casting geom], found keys {sorted(p)}")
+    ids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, str(g)) for g in geoms]
+    for g, i in zip(geoms, ids, strict=True):
+        if i < 0:
+            raise ModelError(f"contact pair {name!r}: geom {g!r} is not in the model")
+    return {ids[0]}, {ids[1]}, int(m.geom_bodyid[ids[1]])
+
+
 def _contacts(ctx: _Context) -> dict[str, ContactForce]:
     m, d = ctx.model, ctx.data
     out = {}
     res = np.zeros(6)
-    idx = {n: i for i, n in enumerate(ctx.mesh_names)}
-    per_pair: dict[str, list] = {p["name"]: [] for p in ctx.contact_pairs}
-    key = {}
-    for p in ctx.contact_pairs:
-        a, b = idx.get(p["target"], -1), idx.get(p["casting"], -1)
-        key[frozenset((a, b))] = (p["name"], b)
+    sides = {str(p["name"]): _pair_sides(ctx, p) for p in ctx.contact_pairs}
+    per_pair: dict[str, list] = {n: [] for n in sides}
     for i in range(d.ncon):
         c = d.contact[i]
-        ma, mb = ctx.geom_mesh[c.geom1], ctx.geom_mesh[c.geom2]
-        hit = key.get(frozenset((ma, mb)))
-        if hit is None or c.efc_address < 0:
+        if c.efc_address < 0:
+            continue
+        g1, g2 = int(c.geom1), int(c.geom2)
+        hit = None
+        for pname, (ga, gb, _) in sides.items():
+            if g1 in ga and g2 in gb:
+                hit = (pname, True)
+            elif g2 in ga and g1 in gb:
+                hit = (pname, False)
+            if hit is not None:
+                break
+        if hit is None:
             continue
         mujoco.mj_contactForce(m, d, i, res)
         fn = float(res[0])
         if fn <= 0:
             continue
         normal = np.array(c.frame[:3])
-        ref_is_2 = mb == hit[1]
+        ref_is_2 = hit[1]
         # MuJoCo's normal points from geom1 to geom2 and pushes geom2 along it
         fvec = fn * normal if ref_is_2 else -fn * normal
-        piece = c.geom2 if ref_is_2 else c.geom1
+        piece = g2 if ref_is_2 else g1
         per_pair[hit[0]].append((fvec, fn, np.array(c.pos), piece))
-    for p in ctx.contact_pairs:
-        name = p["name"]
-        ref = idx.get(p["casting"], -1)
-        bid = ctx.mesh_body[ref] if ref >= 0 else 0
+    for name, (_, _, bid) in sides.items():
         bname = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, bid) or ""
         R = d.xmat[bid].reshape(3, 3)
         x0 = d.xpos[bid]

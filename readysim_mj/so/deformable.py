@@ -14,7 +14,28 @@ frame's inertial and external-load share from inverse dynamics (held in coordina
 secondary motion moves the loads' points by millimetres). Primary rows are the SO's
 constraints (reserves act there only); secondary rows are the knee's equilibrium (no reserves).
 
-Sequential linearisation (a trust-region SQP), per iteration k at q_s^k:
+Default method 'equilibrate' (``solve_frame_deformable(..., method="equilibrate")``): the
+secondary coordinates are always the knee solver's equilibrium
+(:func:`readysim_mj.knee.equilibrium.solve_secondary`, analytic contact stiffness, 0.1 N /
+0.01 N m) under the current tensions and the frame's inertial/external share; the first one
+settles the IK secondary values (deep in contact) under the start tensions. Each iteration
+forms K (below), solves the QP of step 2 for new activations (its secondary step only a
+prediction, |dq| <= ``TRUST_MAX``), applies the activation change under-relaxed (halved when
+the change reverses direction, down to ``RELAX_MIN``: the rough contact makes the QP's
+proposals oscillate) and re-settles the knee from q_s + dq. Far from the fixed point (activation
+change > ``SETTLE_FAR_DA``) the knee solve is capped at ``SETTLE_ITER_FAR`` iterations.
+Converged (strict) when the knee solve converged, the secondary residual (this module's own
+evaluation) is within eq_tol_force / eq_tol_torque, the primary residual within residual_tol
+and the QP's proposed activation change < tol_activation. A frame that meets the equilibrium
+and primary tolerances for ``FEASIBLE_STALL`` linearisations while the activation proposals keep
+moving stops with ``converged=False`` and a status starting "equilibrium met" (the physically
+feasible frame with the smallest activation proposal change is returned): feasible, not
+optimal to tol_activation. Measured on lenhart2015 overground_17 (see the report of the
+change): the SQP below stalls at 14-1500x the tolerance; the alternation meets the strict
+tolerances on the frames it converges.
+
+Method 'sqp' (the former default), sequential linearisation (a trust-region SQP), per
+iteration k at q_s^k:
 
 1. K = dT/dq_s (all coordinates x secondary) by forward differences at the current tensions,
    with a secant step ``_FD`` = 50 um / 50 urad: the cartilage contact force of the converted
@@ -74,6 +95,13 @@ TRUST0 = 0.001  # m: first trust region of a warm-started frame
 TRUST_MAX = 0.005  # m
 STEP_WEIGHT = 10.0  # cost weight on the secondary step (per m): keeps the QP strictly convex
 SLACK_WEIGHT = 30.0
+SETTLE_FAR_DA = 0.05  # activation change above which the knee solve is capped (equilibrate)
+SETTLE_ITER_FAR = 20  # its iteration cap there
+ADAPT_TRUST_EQ = False  # adapt the predicted-step trust region to K's prediction quality
+TRUST_MIN_EQ = 5e-5  # m: the smallest trust region on the predicted step (equilibrate)
+FEASIBLE_STALL = 10  # equilibrate: feasible linearisations without settled activations -> stop
+FEASIBLE_PREFIX = "equilibrium met"  # status of a feasible frame whose activations did not settle
+RELAX_MIN = 0.05  # the smallest under-relaxation of the activation update (equilibrate)
 NONMONOTONE = 1.5  # a step may raise the merit by this factor (the contact force is rough)  # cost weight on the secondary rows' slack (per N)
 
 
@@ -328,7 +356,8 @@ def _static_nc(dm: DeformableModel, data: Any, qpos: np.ndarray, J: np.ndarray) 
 
 def solve_frame_deformable(dm: DeformableModel, q: np.ndarray, qdot: np.ndarray, tau: np.ndarray,
                            warm: Mapping[str, np.ndarray] | None = None,
-                           data: Any | None = None) -> dict[str, np.ndarray]:
+                           data: Any | None = None, *,
+                           method: str = "equilibrate") -> dict[str, np.ndarray]:
     """One deformable frame. q, qdot (nc,): the kinematics (secondary entries: the start when
     there is no warm start); tau (nc,): inverse dynamics at q. warm: the previous frame's result
     (its 'secondary', 'activation', 'reserve_control', 'muscle_force' start this one). Returns
@@ -343,6 +372,8 @@ def solve_frame_deformable(dm: DeformableModel, q: np.ndarray, qdot: np.ndarray,
     from readysim_mj.so.problem import _weights, frame_matrices, solve_qp
 
     t0, c0 = _time.perf_counter(), _time.process_time()
+    if method not in ("equilibrate", "sqp"):
+        raise ReadySimError(f"deformable method {method!r}, expected 'equilibrate' or 'sqp'")
     som, st = dm.som, dm.som.settings
     idm = som.idm
     data = mujoco.MjData(idm.model) if data is None else data
@@ -389,6 +420,19 @@ def solve_frame_deformable(dm: DeformableModel, q: np.ndarray, qdot: np.ndarray,
     def merit(rp: np.ndarray, rs: np.ndarray) -> float:
         return float(np.sum(rp ** 2) + np.sum((rs * rscale) ** 2))
 
+    if method == "equilibrate":
+        try:
+            out = _equilibrate_loop(dm, q, extra, qs, x, state, residual, static, warm is not None
+                                    and usable)
+            qs, x, F, rp, rs, converged, reason, it, cost = out
+        except (SolverError, ReadySimError, np.linalg.LinAlgError) as e:
+            S0 = state(qs)
+            F, rp, rs = residual(S0, x)
+            converged, reason, it, cost = False, f"{type(e).__name__}: {e}", 0, float("nan")
+        static.eval(qs)
+        report = static.report()
+        return _frame_result(dm, x, F, qs, report, rp, rs, converged, reason, it,
+                             _time.perf_counter() - t0, _time.process_time() - c0, cost)
     S = state(qs)
     F, rp, rs = residual(S, x)
     phi = merit(rp, rs)
@@ -471,6 +515,152 @@ def solve_frame_deformable(dm: DeformableModel, q: np.ndarray, qdot: np.ndarray,
     report = static.report()
     return _frame_result(dm, x, F, qs, report, rp, rs, converged, reason, it,
                          _time.perf_counter() - t0, _time.process_time() - c0, cost)
+
+
+def _fd_stiffness(dm: DeformableModel, static: _Static, qs: np.ndarray, extra: np.ndarray,
+                  F: np.ndarray, T0: np.ndarray) -> np.ndarray:
+    """dT/dq_s (nc, ns) by forward secants of length ``_FD`` at fixed tensions F."""
+    K = np.zeros((T0.shape[0], qs.shape[0]))
+    for j in range(qs.shape[0]):
+        xp = qs.copy()
+        h = _FD if xp[j] + _FD <= dm.upper[j] else -_FD
+        xp[j] += h
+        tj, Dj = static.eval(xp)
+        K[:, j] = (tj + extra + Dj.T @ F - T0) / h
+    return K
+
+
+def _settle(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, F: np.ndarray,
+            init: np.ndarray, **kw: Any) -> Any:
+    """The knee solver's equilibrium of the secondary coordinates at the primary pose of q under
+    the muscle tensions F and the frame's inertial/external share (coordinate forces -extra on
+    the secondary rows): :func:`readysim_mj.knee.equilibrium.solve_secondary`."""
+    from readysim_mj.knee.equilibrium import Loads, solve_secondary
+
+    st = dm.som.settings
+    names = dm.som.idm.coordinates
+    loads = Loads(muscle_forces=dict(zip(dm.som.muscle_names, map(float, F), strict=True)),
+                  coordinate_forces={names[j]: -float(extra[j]) for j in dm.sec})
+    return solve_secondary(dm.pkg, q, loads, init=np.asarray(init, float),
+                           tol_force=st.eq_tol_force, tol_torque=st.eq_tol_torque, **kw)
+
+
+def _equilibrate_loop(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, qs: np.ndarray,
+                      x: np.ndarray, state: Any, residual: Any, static: _Static,
+                      warm: bool) -> tuple:
+    """Activations and secondary coordinates by alternation (see module docs, 'equilibrate'):
+    the secondary coordinates always in the knee solver's equilibrium under the current
+    tensions, the activations by the linearised QP (secondary rows coupled through the secant
+    stiffness K, their step only predicted), until the activations settle, the primary
+    residual is within residual_tol and the equilibrium within eq_tol_force / eq_tol_torque.
+    Returns (qs, x, F, rp, rs, converged, reason, iterations, cost)."""
+    from readysim_mj.so.problem import _weights, solve_qp
+
+    som, st = dm.som, dm.som.settings
+    nm, ns = len(som.muscle_names), len(dm.sec)
+    nx = nm + len(som.reserves)
+    sec, prim = dm.sec, dm.prim_rows
+    rows = np.concatenate([prim, sec])
+    scale = np.where(dm.rot, _LS, 1.0)
+    rscale = np.where(dm.rot, 1.0 / _LS, 1.0)
+    tol_s = np.where(dm.rot, st.eq_tol_torque, st.eq_tol_force)
+    lo_x, hi_x = som.min_control.copy(), som.max_control.copy()
+    S = state(qs)
+    F = x[:nm] * S["mats"]["F1"] + S["mats"]["P"]
+    eq = _settle(dm, q, extra, F, qs)
+    qs = np.clip(np.asarray(eq.secondary, float), dm.lower, dm.upper)
+    it, cost, status = 0, float("nan"), ""
+    best: tuple | None = None
+    reason = f"no convergence in {st.max_outer} linearisations"
+    converged = False
+    relax, prev_step = 1.0, None
+    trust = TRUST0 if ADAPT_TRUST_EQ else TRUST_MAX
+    feasible, feas_best = 0, (np.inf, None)
+    while it < st.max_outer:
+        it += 1
+        S = state(qs)
+        F, rp, rs = residual(S, x)
+        worst = float(np.max(np.abs(rs) / tol_s))
+        key = (worst > 1.0, float(np.max(np.abs(rp), initial=0.0)) + worst)
+        if best is None or key < best[0]:
+            best = (key, qs, x, F, rp, rs, cost)
+        mats, D = S["mats"], S["D"]
+        T0 = S["tau"] + D.T @ F
+        K = _fd_stiffness(dm, static, qs, extra, F, T0)
+        A = np.zeros((rows.shape[0], nx + 2 * ns))
+        A[:, :nm] = -D[:, rows].T * mats["F1"][None, :]
+        A[:, nm:nx] = mats["G"][rows]
+        A[:, nx:nx + ns] = -K[rows]
+        A[prim.shape[0]:, nx + ns:] = np.diag(1.0 / rscale)
+        b = S["tau"][rows] + D[:, rows].T @ mats["P"]
+        s_, o_ = _weights(som, mats["F1"], mats["P"])
+        sw = np.concatenate([s_, np.full(ns, STEP_WEIGHT) * scale, np.full(ns, SLACK_WEIGHT)])
+        ow = np.concatenate([o_, np.zeros(2 * ns)])
+        lo_dq = np.maximum(-trust / scale, dm.lower - qs)
+        hi_dq = np.minimum(trust / scale, dm.upper - qs)
+        lo = np.concatenate([lo_x, lo_dq, np.full(ns, -np.inf)])
+        hi = np.concatenate([hi_x, hi_dq, np.full(ns, np.inf)])
+        z0 = np.concatenate([x, np.zeros(2 * ns)])
+        zs, qp_ok, status, _ = solve_qp(som, A, b, sw, ow, lo, hi, np.clip(z0, lo, hi))
+        if not np.all(np.isfinite(zs)):
+            reason = f"QP failed ({status})"
+            break
+        zs = np.clip(zs, lo, hi)
+        xn, dq = zs[:nx], zs[nx:nx + ns]
+        da = float(np.max(np.abs(xn[:nm] - x[:nm]), initial=0.0))
+        cost = float(np.sum(np.abs(s_ * xn + o_) ** st.exponent))
+        ok_now = (eq.converged and worst <= 1.0
+                  and float(np.max(np.abs(rp), initial=0.0)) <= st.residual_tol)
+        if ok_now and qp_ok and da < st.tol_activation:  # da: the QP's full proposal
+            converged, reason = True, "converged"
+            best = (key, qs, x, F, rp, rs, cost)
+            break
+        if ok_now:
+            feasible += 1
+            if feasible == 1 or da < feas_best[0]:
+                feas_best = (da, (key, qs, x, F, rp, rs, cost))
+            if feasible >= FEASIBLE_STALL:
+                best = feas_best[1]
+                reason = (f"{FEASIBLE_PREFIX} (strict tolerances) at {feasible} linearisations, "
+                          f"activations unsettled: QP proposal change {feas_best[0]:.3g} "
+                          f">= tol_activation {st.tol_activation:g}")
+                break
+        step_x = xn - x
+        if prev_step is not None and float(step_x[:nm] @ prev_step[:nm]) < 0.0:
+            relax = max(RELAX_MIN, 0.5 * relax)  # the activations reverse: damp the update
+        else:
+            relax = min(1.0, 1.5 * relax)
+        prev_step = relax * step_x
+        x = np.clip(x + relax * step_x, lo_x, hi_x)
+        dq = relax * dq
+        Fn = x[:nm] * mats["F1"] + mats["P"]
+        # far from the fixed point an approximate equilibrium serves: cap the knee solver
+        kw = {"max_iter": SETTLE_ITER_FAR, "max_restarts": 0} if da > SETTLE_FAR_DA else {}
+        eq = _settle(dm, q, extra, Fn, np.clip(qs + dq, dm.lower, dm.upper), **kw)
+        if not eq.converged and not kw:  # try from the current point too
+            eq2 = _settle(dm, q, extra, Fn, qs)
+            if eq2.residual_norm < eq.residual_norm:
+                eq = eq2
+        qn = np.clip(np.asarray(eq.secondary, float), dm.lower, dm.upper)
+        # the trust region on the predicted secondary step follows how well K predicted it
+        pred = float(np.max(np.abs(dq * scale)))
+        miss = float(np.max(np.abs((qn - qs - dq) * scale)))
+        if ADAPT_TRUST_EQ:  # measured: hurts on lenhart2015 (frames stall), off by default
+            trust = (max(TRUST_MIN_EQ, 0.5 * trust) if miss > max(pred, 1e-5)
+                     else min(TRUST_MAX, 1.5 * trust))
+        qs = qn
+    assert best is not None
+    if not converged and feas_best[1] is not None and not reason.startswith(FEASIBLE_PREFIX):
+        best = feas_best[1]
+        reason = (f"{FEASIBLE_PREFIX} (strict tolerances), activations unsettled after "
+                  f"{it} linearisations: QP proposal change {feas_best[0]:.3g} >= "
+                  f"tol_activation {st.tol_activation:g}")
+    _, qs, x, F, rp, rs, cost = best
+    if not converged and reason.startswith("no convergence"):
+        reason += (f" (equilibrate: secondary residual {np.max(np.abs(rs) / tol_s):.3g} x tol, "
+                   f"primary {np.max(np.abs(rp), initial=0.0):.3g}, QP {status})")
+    return qs, x, F, rp, rs, converged, reason, it, cost
+
 
 
 def _frame_result(dm: DeformableModel, x: np.ndarray, F: np.ndarray, qs: np.ndarray,
