@@ -187,6 +187,11 @@ def test_contact_pair_roles() -> None:
     assert contact_pair_roles(lenhart) == ("tf_contact", "pf_contact")
     assert contact_pair_roles(dm) == ("knee_contact", "pf_contact")
     assert contact_pair_roles({}) == ("", "")
+    from readysim_mj.mjcf.default_model import load_default
+
+    tf, pf = contact_pair_roles(load_default().meta)  # one pair per compartment: all of them
+    assert set(tf.split(",")) == {"tf_medial", "tf_lateral"}
+    assert {"pf_medial", "pf_lateral"} <= set(pf.split(","))
 
 
 def test_result_defaults_are_nan_shaped() -> None:

@@ -94,7 +94,7 @@ TRUST_COLD = 0.002  # m: first trust region of a cold-started frame
 TRUST0 = 0.001  # m: first trust region of a warm-started frame
 TRUST_MAX = 0.005  # m
 STEP_WEIGHT = 10.0  # cost weight on the secondary step (per m): keeps the QP strictly convex
-SLACK_WEIGHT = 30.0
+SLACK_WEIGHT = 30.0  # cost weight on the secondary rows' slack (per N)
 SETTLE_FAR_DA = 0.05  # activation change above which the knee solve is capped (equilibrate)
 SETTLE_ITER_FAR = 20  # its iteration cap there
 ADAPT_TRUST_EQ = False  # adapt the predicted-step trust region to K's prediction quality
@@ -102,14 +102,14 @@ TRUST_MIN_EQ = 5e-5  # m: the smallest trust region on the predicted step (equil
 FEASIBLE_STALL = 10  # equilibrate: feasible linearisations without settled activations -> stop
 FEASIBLE_PREFIX = "equilibrium met"  # status of a feasible frame whose activations did not settle
 RELAX_MIN = 0.05  # the smallest under-relaxation of the activation update (equilibrate)
-NONMONOTONE = 1.5  # a step may raise the merit by this factor (the contact force is rough)  # cost weight on the secondary rows' slack (per N)
+NONMONOTONE = 1.5  # a step may raise the merit by this factor (the contact force is rough)
 
 
 @dataclass(frozen=True, eq=False)
 class DeformableModel:
     """A deformable-mode SO model: the rigid SOModel, the package (for the knee solver), the
     secondary coordinate indices, the primary rows constrained by the SO, the ligament names,
-    the TF and PF contact pair names ('' when absent) and the body weight (N)."""
+    the TF and PF contact pair names (comma-separated, '' when absent) and the body weight (N)."""
 
     som: Any
     pkg: Any
@@ -127,16 +127,16 @@ class DeformableModel:
 
 
 def contact_pair_roles(meta: Mapping[str, Any]) -> tuple[str, str]:
-    """(tibiofemoral pair name, patellofemoral pair name) of the package's contacts: a pair
-    whose name or meshes mention the patella is PF, the first other one TF ('' when absent)."""
-    tf, pf = "", ""
+    """(tibiofemoral pairs, patellofemoral pairs) of the package's contacts, each a
+    comma-separated list of pair names ('' when absent): a pair whose name or meshes mention
+    the patella (or whose name starts with 'pf') is PF, every other one TF. The built-in model
+    has one pair per compartment (tf_medial, tf_lateral; pf_medial, ...): their loads add up."""
+    tf: list[str] = []
+    pf: list[str] = []
     for p in (meta.get("contact") or {}).get("pairs", []):
         text = " ".join(str(p.get(k, "")) for k in ("name", "target", "casting")).lower()
-        if ("patell" in text or p.get("name", "").startswith("pf")) and not pf:
-            pf = str(p["name"])
-        elif not tf:
-            tf = str(p["name"])
-    return tf, pf
+        (pf if "patell" in text or str(p.get("name", "")).startswith("pf") else tf).append(str(p["name"]))
+    return ",".join(tf), ",".join(pf)
 
 
 def body_weight_n(pkg: Any) -> float:
@@ -676,11 +676,20 @@ def _frame_result(dm: DeformableModel, x: np.ndarray, F: np.ndarray, qs: np.ndar
     if tuple(report["ligament_names"]) == dm.ligament_names:
         lig = np.asarray(report["ligament_force"], float)
 
-    def contact(name: str) -> tuple[float, float, float, np.ndarray, float]:
-        cf = report["contacts"].get(name) if name else None
-        if cf is None:
+    def contact(names: str) -> tuple[float, float, float, np.ndarray, float]:
+        """The pairs' summed load: |sum of forces|, medial, lateral, force-weighted CoP
+        (in the first pair's reference frame, NaN when the pairs' frames differ), contacts."""
+        cfs = [report["contacts"][n] for n in names.split(",") if n and n in report["contacts"]]
+        if not cfs:
             return np.nan, np.nan, np.nan, np.full(3, np.nan), np.nan
-        return cf.magnitude, cf.medial, cf.lateral, np.asarray(cf.cop, float), float(cf.n_contacts)
+        mag = float(np.linalg.norm(np.sum([np.asarray(c.total, float) for c in cfs], axis=0)))
+        w = np.array([c.magnitude for c in cfs], float)
+        cops = np.array([np.asarray(c.cop, float) for c in cfs])
+        ok = np.isfinite(cops).all(axis=1) & (w > 0)
+        same = len({c.body for c in cfs}) == 1
+        cop = (w[ok] @ cops[ok]) / w[ok].sum() if ok.any() and same else np.full(3, np.nan)
+        return (mag, float(sum(c.medial for c in cfs)), float(sum(c.lateral for c in cfs)), cop,
+                float(sum(c.n_contacts for c in cfs)))
 
     tf, pf = contact(dm.tf_pair), contact(dm.pf_pair)
     a = x[:nm]
