@@ -278,6 +278,9 @@ def test_deformable_mode_runs_and_flags_its_frames(tmp_path):
     assert n_bad == 0 or any("did not converge" in n for n in res.trials[0].notes)
     # the knee loads are taken at the solved secondary pose, not the IK pose
     assert np.all(np.isfinite(res.trials[0].knee.ligament_force))
+    # both compartments of the built-in knee carry load on converged frames
+    ok = so.converged
+    assert ok.any() and np.all(so.tf_medial_n[ok] > 0) and np.all(so.tf_lateral_n[ok] > 0)
 
 
 # ----------------------------------------------------------------------------- full run

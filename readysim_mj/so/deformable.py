@@ -66,7 +66,7 @@ from __future__ import annotations
 
 import time as _time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -227,8 +227,23 @@ def _knee_model(pkg: Any) -> _KneeModel:
             gid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, g)
             if gid >= 0:
                 geom_mesh[gid] = k
-    pairs = [(str(p["name"]), idx.get(p.get("target"), -1), idx.get(p.get("casting"), -1))
-             for p in cmeta.get("pairs", [])]
+    pairs = []
+    for p in cmeta.get("pairs", []):
+        if "target" not in p and len(p.get("geoms") or ()) == 2:
+            # the built-in model's form: two primitive geoms, each its own pseudo-mesh
+            ends = []
+            for g in p["geoms"]:
+                gid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, str(g))
+                if gid < 0:
+                    ends.append(-1)
+                    continue
+                if geom_mesh[gid] < 0:
+                    geom_mesh[gid] = len(mesh_body)
+                    mesh_body.append(int(model.geom_bodyid[gid]))
+                ends.append(int(geom_mesh[gid]))
+            pairs.append((str(p["name"]), ends[0], ends[1]))
+        else:
+            pairs.append((str(p["name"]), idx.get(p.get("target"), -1), idx.get(p.get("casting"), -1)))
     km = _KneeModel(model, mujoco.MjData(model), pkg.coordinate_map(), lig_ids, ligs, pairs,
                     geom_mesh, mesh_body)
     if len(_KNEE_CACHE) > 4:
@@ -241,13 +256,16 @@ def _knee_model(pkg: Any) -> _KneeModel:
 class ContactLoad:
     """One contact pair's load: magnitude |sum of forces on the casting body| (N), medial /
     lateral sums of normal forces (N; lateral = +z of the casting body for a right limb),
-    centre of pressure in the casting body's frame (m; NaN without contact), contacts."""
+    centre of pressure in the casting body's frame (m; NaN without contact), contacts; total:
+    the summed force on the casting body (N, world frame); body: the casting body's name."""
 
     magnitude: float
     medial: float
     lateral: float
     cop: np.ndarray
     n_contacts: int
+    total: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    body: str = ""
 
 
 def _contact_loads(km: _KneeModel) -> dict[str, ContactLoad]:
@@ -284,7 +302,8 @@ def _contact_loads(km: _KneeModel) -> dict[str, ContactLoad]:
         lat = side * local[:, 2] > 0
         out[name] = ContactLoad(float(np.linalg.norm(fv.sum(axis=0))), float(fnv[~lat].sum()),
                                 float(fnv[lat].sum()),
-                                (fnv[:, None] * local).sum(axis=0) / fnv.sum(), len(its))
+                                (fnv[:, None] * local).sum(axis=0) / fnv.sum(), len(its),
+                                fv.sum(axis=0), bname)
     return out
 
 
