@@ -388,7 +388,7 @@ def solve_frame_deformable(dm: DeformableModel, q: np.ndarray, qdot: np.ndarray,
     feasible) and a small cost on dq; a step whose actual residual is not smaller is refused
     and the trust region shrunk."""
     from readysim_mj.so.inverse_dynamics import map_state
-    from readysim_mj.so.problem import _weights, frame_matrices, solve_qp
+    from readysim_mj.so.problem import frame_matrices
 
     t0, c0 = _time.perf_counter(), _time.process_time()
     if method not in ("equilibrate", "sqp"):
@@ -483,20 +483,10 @@ def solve_frame_deformable(dm: DeformableModel, q: np.ndarray, qdot: np.ndarray,
             A[:, nx:nx + ns] = -K[rows]
             A[prim.shape[0]:, nx + ns:] = np.diag(1.0 / rscale)
             b = S["tau"][rows] + D[:, rows].T @ mats["P"]
-            s_, o_ = _weights(som, mats["F1"], mats["P"])
-            sw = np.concatenate([s_, np.full(ns, STEP_WEIGHT) * scale,
-                                 np.full(ns, SLACK_WEIGHT)])
-            ow = np.concatenate([o_, np.zeros(2 * ns)])
-            lo_dq = np.maximum(-trust / scale, lo_s - qs)
-            hi_dq = np.minimum(trust / scale, hi_s - qs)
-            lo = np.concatenate([lo_x, lo_dq, np.full(ns, -np.inf)])
-            hi = np.concatenate([hi_x, hi_dq, np.full(ns, np.inf)])
-            z0 = np.concatenate([x, np.zeros(2 * ns)])
-            zs, qp_ok, status, _ = solve_qp(som, A, b, sw, ow, lo, hi, np.clip(z0, lo, hi))
-            if not np.all(np.isfinite(zs)):
+            zs, qp_ok, status, s_, o_ = _qp_step(som, mats, A, b, x, qs, lo_x, hi_x, lo_s, hi_s, trust, scale)
+            if zs is None:
                 reason = f"QP failed ({status})"
                 break
-            zs = np.clip(zs, lo, hi)
             xn, dq = zs[:nx], zs[nx:nx + ns]
             Sn = state(qs + dq)
             Fn, rpn, rsn = residual(Sn, xn)
@@ -536,6 +526,29 @@ def solve_frame_deformable(dm: DeformableModel, q: np.ndarray, qdot: np.ndarray,
                          _time.perf_counter() - t0, _time.process_time() - c0, cost)
 
 
+def _qp_step(som: Any, mats: Mapping[str, Any], A: np.ndarray, b: np.ndarray, x: np.ndarray,
+             qs: np.ndarray, lo_x: np.ndarray, hi_x: np.ndarray, lo_s: np.ndarray, hi_s: np.ndarray,
+             trust: float, scale: np.ndarray) -> tuple[np.ndarray | None, bool, Any, np.ndarray, np.ndarray]:
+    """One linearised QP over z = (activations and reserves, secondary step, slacks): cost
+    weights from the muscles plus STEP_WEIGHT on the step and SLACK_WEIGHT on the slacks, the
+    step inside the trust region and the coordinate range. Returns (z clipped to its bounds, or
+    None when the QP gives non-finite values; whether the QP solved; its status; the muscle
+    weights s_, o_)."""
+    from readysim_mj.so.problem import _weights, solve_qp
+
+    ns = qs.shape[0]
+    s_, o_ = _weights(som, mats["F1"], mats["P"])
+    sw = np.concatenate([s_, np.full(ns, STEP_WEIGHT) * scale, np.full(ns, SLACK_WEIGHT)])
+    ow = np.concatenate([o_, np.zeros(2 * ns)])
+    lo = np.concatenate([lo_x, np.maximum(-trust / scale, lo_s - qs), np.full(ns, -np.inf)])
+    hi = np.concatenate([hi_x, np.minimum(trust / scale, hi_s - qs), np.full(ns, np.inf)])
+    z0 = np.concatenate([x, np.zeros(2 * ns)])
+    zs, qp_ok, status, _ = solve_qp(som, A, b, sw, ow, lo, hi, np.clip(z0, lo, hi))
+    if not np.all(np.isfinite(zs)):
+        return None, bool(qp_ok), status, s_, o_
+    return np.clip(zs, lo, hi), bool(qp_ok), status, s_, o_
+
+
 def _fd_stiffness(dm: DeformableModel, static: _Static, qs: np.ndarray, extra: np.ndarray,
                   F: np.ndarray, T0: np.ndarray) -> np.ndarray:
     """dT/dq_s (nc, ns) by forward secants of length ``_FD`` at fixed tensions F."""
@@ -573,8 +586,6 @@ def _equilibrate_loop(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, qs:
     stiffness K, their step only predicted), until the activations settle, the primary
     residual is within residual_tol and the equilibrium within eq_tol_force / eq_tol_torque.
     Returns (qs, x, F, rp, rs, converged, reason, iterations, cost)."""
-    from readysim_mj.so.problem import _weights, solve_qp
-
     som, st = dm.som, dm.som.settings
     nm, ns = len(som.muscle_names), len(dm.sec)
     nx = nm + len(som.reserves)
@@ -612,19 +623,10 @@ def _equilibrate_loop(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, qs:
         A[:, nx:nx + ns] = -K[rows]
         A[prim.shape[0]:, nx + ns:] = np.diag(1.0 / rscale)
         b = S["tau"][rows] + D[:, rows].T @ mats["P"]
-        s_, o_ = _weights(som, mats["F1"], mats["P"])
-        sw = np.concatenate([s_, np.full(ns, STEP_WEIGHT) * scale, np.full(ns, SLACK_WEIGHT)])
-        ow = np.concatenate([o_, np.zeros(2 * ns)])
-        lo_dq = np.maximum(-trust / scale, dm.lower - qs)
-        hi_dq = np.minimum(trust / scale, dm.upper - qs)
-        lo = np.concatenate([lo_x, lo_dq, np.full(ns, -np.inf)])
-        hi = np.concatenate([hi_x, hi_dq, np.full(ns, np.inf)])
-        z0 = np.concatenate([x, np.zeros(2 * ns)])
-        zs, qp_ok, status, _ = solve_qp(som, A, b, sw, ow, lo, hi, np.clip(z0, lo, hi))
-        if not np.all(np.isfinite(zs)):
+        zs, qp_ok, status, s_, o_ = _qp_step(som, mats, A, b, x, qs, lo_x, hi_x, dm.lower, dm.upper, trust, scale)
+        if zs is None:
             reason = f"QP failed ({status})"
             break
-        zs = np.clip(zs, lo, hi)
         xn, dq = zs[:nx], zs[nx:nx + ns]
         da = float(np.max(np.abs(xn[:nm] - x[:nm]), initial=0.0))
         cost = float(np.sum(np.abs(s_ * xn + o_) ** st.exponent))
