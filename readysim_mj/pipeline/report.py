@@ -107,6 +107,11 @@ def _top(values: np.ndarray, names: Sequence[str], k: int) -> list[int]:
     return [int(j) for j in np.argsort(peak)[::-1][:k] if peak[j] > 0]
 
 
+def _pose(tr: Any) -> str:
+    """Where the knee loads were taken: the IK pose, or the deformable SO's solved pose."""
+    return "solved knee pose" if getattr(tr.so, "mode", "rigid") == "deformable" else "IK pose"
+
+
 def _muscle_forces(plt: Any, tr: Any, stance: Any, path: Path) -> None:
     so = tr.so
     fig, ax = plt.subplots(figsize=(8, 4.5))
@@ -132,7 +137,7 @@ def _contact_forces(plt: Any, tr: Any, stance: Any, path: Path) -> None:
         axes[0].plot(kn.time, np.sum(kn.contact_magnitude, axis=1) / bw, "k--", lw=1, label="sum of pairs")
     if not kn.contact_names:
         _empty(axes[0], "no articular contact in this model")
-    _axes_time(axes[0], stance, "contact force (BW)", f"articular contact |F| at the IK pose "
+    _axes_time(axes[0], stance, "contact force (BW)", f"articular contact |F| at the {_pose(tr)} "
                f"(BW = {bw:.0f} N)")
     loads = tr.loads
     for k in range(loads.k if loads is not None else 0):
@@ -155,7 +160,7 @@ def _ligament_forces(plt: Any, tr: Any, stance: Any, path: Path) -> None:
     if not idx:
         _empty(ax, "no ligament carries load (or the model has none)")
     _axes_time(ax, stance, "ligament force (N)", f"the {len(idx)} most loaded ligament bundles "
-               "(Blankevoort law at the IK pose)")
+               f"(Blankevoort law at the {_pose(tr)})")
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
