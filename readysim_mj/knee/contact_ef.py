@@ -390,9 +390,24 @@ def ef_contact(
     min_proximity: float = 0.0,
     max_proximity: float = 0.01,
     index: TriangleIndex | None = None,
+    subset: np.ndarray | None = None,
+    hint: np.ndarray | None = None,
+    side_limit: float | None = None,
 ) -> EFResult:
     """Elastic-foundation contact of ``casting`` on ``target`` with the casting frame at
-    ``T_target_casting`` (4x4, target <- casting). Result in the casting frame."""
+    ``T_target_casting`` (4x4, target <- casting). Result in the casting frame.
+
+    subset: casting triangle ids that may touch (the others are taken as out of contact;
+    a caller that knows where contact can be, e.g. the quasi-static solver, passes it).
+    hint: (m,) a target triangle per casting triangle (-1 none), e.g. the previous pose's
+    ``target_tri``: a ray that hits its hinted triangle within the proximity range takes
+    that hit without a search (the sheets are single-layered within the range).
+    side_limit: rays whose origin lies farther than this [m] outside the plane of the
+    nearest target triangle are not cast (such a ray runs away from the target). None: the
+    plane of the nearest of every COARSE-th target centre with a 1 mm allowance (cheap,
+    for one-off evaluations); a value: the nearest centre of all (a repeated caller such
+    as the quasi-static solver passes 0.25 mm: far above the ~0.03 mm by which a tangent
+    plane 1 mm off departs from a 20 mm condyle)."""
     if formulation not in FORMULATIONS:
         raise ModelError(f"elastic foundation formulation {formulation!r}, expected one of {FORMULATIONS}")
     if not max_proximity > min_proximity:
@@ -405,13 +420,25 @@ def ef_contact(
     # candidates: a (coarsely sampled) target centre lies within reach and the casting
     # centre is not clearly outside the target's local tangent plane; others cannot hit
     reach = min(max_proximity, 0.008) + 0.002
-    dist0, j0 = index.coarse.query(c_t, k=1, distance_upper_bound=reach)
-    near = np.flatnonzero(np.isfinite(dist0))
-    jt = j0[near] * COARSE
-    side = np.einsum("ij,ij->i", c_t[near] - index.centres[jt], index.normals[jt])
-    near = near[side < 0.001]
+    rows = np.arange(m) if subset is None else np.asarray(subset, np.int64)
     depth = np.zeros(m)
     tri = np.full(m, -1, np.int64)
+    if hint is not None and len(rows):
+        hs = np.asarray(hint, np.int64)[rows]
+        tried = rows[hs >= 0]
+        if len(tried):
+            t_h = _ray_triangle(c_t[tried], -n_t[tried], index, hs[hs >= 0])
+            ok = (t_h > max(min_proximity, 0.0)) & (t_h < max_proximity)
+            depth[tried[ok]] = t_h[ok]
+            tri[tried[ok]] = hs[hs >= 0][ok]
+            rows = np.setdiff1d(rows, tried[ok], assume_unique=True)
+    tree, stride, limit = (index.coarse, COARSE, 0.001) if side_limit is None else \
+        (index.tree, 1, float(side_limit))
+    dist0, j0 = tree.query(c_t[rows], k=1, distance_upper_bound=reach)
+    near = rows[np.isfinite(dist0)]
+    jt = j0[np.isfinite(dist0)] * stride
+    side = np.einsum("ij,ij->i", c_t[near] - index.centres[jt], index.normals[jt])
+    near = near[side < limit]
     if len(near):
         dist, idx = raycast(c_t[near], -n_t[near], index, max(min_proximity, 0.0), max_proximity)
         hit = np.isfinite(dist)
@@ -445,6 +472,23 @@ def ef_contact(
         if w > 0:
             comp_cop[k] = (casting.centres[sel] * fa[sel, None]).sum(axis=0) / w
     return EFResult(depth, p, tri, tri_force, force, moment, area, cop, comp_force, comp_cop, comp_area)
+
+
+def _ray_triangle(o: np.ndarray, dvec: np.ndarray, index: TriangleIndex, tri: np.ndarray) -> np.ndarray:
+    """Moller-Trumbore distance of ray i to triangle tri[i] (NaN where it misses)."""
+    p0, e1, e2 = index.p0[tri], index.e1[tri], index.e2[tri]
+    h = np.cross(dvec, e2)
+    a = np.einsum("ij,ij->i", e1, h)
+    ok = np.abs(a) > 1e-14
+    inv = np.where(ok, 1.0 / np.where(ok, a, 1.0), 0.0)
+    s = o - p0
+    u = inv * np.einsum("ij,ij->i", s, h)
+    q = np.cross(s, e1)
+    w = inv * np.einsum("ij,ij->i", dvec, q)
+    t = inv * np.einsum("ij,ij->i", e2, q)
+    tol = 1e-9
+    hit = ok & (u >= -tol) & (w >= -tol) & (u + w <= 1 + tol)
+    return np.where(hit, t, np.nan)
 
 
 def target_index(target: EFMesh) -> TriangleIndex:

@@ -156,7 +156,8 @@ class ContactForce:
     [N] with the contact point on the medial / lateral side (z of the reference body frame;
     +z is lateral for a right limb); cop: centre of pressure [m, in the reference body frame]
     (NaN without contact); area: summed top-face area of the casting-side pieces in contact
-    [m^2] (piece volume / prism thickness); n_contacts: MuJoCo contacts.
+    [m^2] (piece volume / prism thickness; elastic foundation: casting triangles in contact);
+    n_contacts: MuJoCo contacts (elastic foundation: casting triangles in contact).
     """
 
     name: str
@@ -186,8 +187,10 @@ class Equilibrium:
     residual_norm after each iteration; jacobian: the last dr/dq_s the solver formed
     (secondary order; N/m, N/rad, N m/m, N m/rad), at or next to the solution;
     active_pairs: explicit contact pairs in the collision set at the solution (of
-    ``npair``); probes: pair-culling probes run; cpu_s: process CPU time of the solve [s]
-    (wall_s inflates on a loaded machine).
+    ``npair``; with the elastic foundation: casting triangles in the candidate sets);
+    probes: pair-culling (or candidate-set) probes run; cpu_s: process CPU time of the solve
+    [s] (wall_s inflates on a loaded machine); contact_model: "ef" (elastic foundation of
+    the contact meshes) or "mujoco" (MuJoCo's soft contact), the law balanced.
     """
 
     coordinate_names: tuple[str, ...]
@@ -213,6 +216,7 @@ class Equilibrium:
     active_pairs: int = 0
     probes: int = 0
     cpu_s: float = 0.0
+    contact_model: str = "mujoco"
 
     def coordinate(self, name: str) -> float:
         try:
@@ -512,6 +516,10 @@ class _Context:
     fast: tuple | None = None  # (base qpos, non-secondary coordinate indices, their values)
     cull: _Cull | None = None
     model_full: Any = None  # every explicit pair (probes); ``model`` may be the slot model
+    ef: Any = None  # EFContacts: elastic-foundation contact on a contact-free ``model``
+    data_k: Any = None  # scratch data for the elastic-foundation stiffness
+    contact_model: str = "mujoco"  # "ef" or "mujoco": the contact law the residual balances
+    contact_note: str = ""  # why "auto" fell back to MuJoCo's contact
 
 
 _CACHE: dict[tuple, _Context] = {}
@@ -547,9 +555,14 @@ def _piece_areas(model, meta) -> np.ndarray:
     return areas
 
 
-def _context(pkg) -> _Context:
+CONTACT_MODELS = ("auto", "ef", "mujoco")
+
+
+def _context(pkg, contact: str = "auto") -> _Context:
     meta = pkg.meta
-    key = (id(pkg.model), secondary_names(meta))
+    if contact not in CONTACT_MODELS:
+        raise ModelError(f"contact must be one of {CONTACT_MODELS}, found {contact!r}")
+    key = (id(pkg.model), secondary_names(meta), contact)
     ctx = _CACHE.get(key)
     if ctx is not None and ctx.source is pkg.model:
         return ctx
@@ -561,8 +574,19 @@ def _context(pkg) -> _Context:
     sec = np.array([cmap.index(n) for n in names])
     kinds = {c["name"]: c.get("motion_type", "rotational") for c in meta["coordinates"]}
     rot = np.array([kinds[n] != "translational" for n in names])
+    from readysim_mj.knee.ef_forces import ef_contacts, try_ef_contacts
+
+    cmeta = meta.get("contact", {}) or {}
+    efc, why = (ef_contacts(pkg.model, cmeta), "") if contact == "ef" else \
+        (try_ef_contacts(pkg.model, cmeta) if contact == "auto" else (None, "contact='mujoco'"))
+    if contact == "ef" and efc is None:
+        raise ModelError("contact='ef' needs contact pairs that name two contact meshes "
+                         "(meta['contact']['pairs'][i]['target'/'casting'])", pkg.path)
     model_full = copy.deepcopy(pkg.model)
-    slot = _slot_model(pkg, model_full)
+    if efc is not None:
+        # the elastic foundation replaces MuJoCo's contact: no collision in the solver's model
+        model_full.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
+    slot = _slot_model(pkg, model_full) if efc is None else None
     model = slot if slot is not None else model_full
     model_nc = copy.deepcopy(pkg.model)
     model_nc.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
@@ -570,7 +594,6 @@ def _context(pkg) -> _Context:
     lig_names = tuple(lg["name"] for lg in ligs)
     lig_ids = ligament_tendon_ids(model, list(lig_names)) if ligs else np.zeros((0, 2), int)
     lig_l0 = np.array([float(lg["slack_length"]) for lg in ligs])
-    cmeta = meta.get("contact", {})
     mesh_names = [m["name"] for m in cmeta.get("meshes", [])]
     geom_mesh = -np.ones(model.ngeom, int)
     mesh_body = []
@@ -612,8 +635,12 @@ def _context(pkg) -> _Context:
     if all(n in carriers and n not in dependent for n in names):
         ctx.sec_adr = np.array([carriers[n] for n in names], int)
     ctx.model_full = model_full
-    ctx.cull = _make_slot_cull(model_full, model, CULL_DISTANCE) if slot is not None else \
-        _make_cull(model, CULL_DISTANCE)
+    if efc is not None:
+        ctx.ef, ctx.data_k, ctx.contact_model = efc, mujoco.MjData(model), "ef"
+    else:
+        ctx.contact_note = why if cmeta.get("pairs") else ""
+        ctx.cull = _make_slot_cull(model_full, model, CULL_DISTANCE) if slot is not None else \
+            _make_cull(model, CULL_DISTANCE)
     if len(_CACHE) > 4:
         _CACHE.clear()
     _CACHE[key] = ctx
@@ -818,6 +845,10 @@ def _residual_on(ctx, m, d, coords, rl, jmap) -> tuple[np.ndarray, float]:
     _set_qpos(ctx, d, coords)
     _inverse(ctx, m, d)
     qa, bal = _applied(ctx, m, d, rl, jmap)
+    if ctx.ef is not None and m is ctx.model:
+        from readysim_mj.knee.ef_forces import ef_generalized
+
+        qa = qa + ef_generalized(ctx.ef, m, d)
     tau = jmap.T @ (d.qfrc_inverse - qa) - rl.tau_coord
     return tau[ctx.sec], bal
 
@@ -868,9 +899,11 @@ def load_forces(model, data, loads: Loads) -> np.ndarray:
     return _applied(None, model, data, rl, np.zeros((model.nv, 0)))[0]
 
 
-def evaluate_residual(pkg, coords: Mapping[str, float] | np.ndarray, loads: Loads | None = None) -> np.ndarray:
-    """r (secondary coordinates' order) at the full coordinate vector/dict ``coords``."""
-    ctx = _context(pkg)
+def evaluate_residual(pkg, coords: Mapping[str, float] | np.ndarray, loads: Loads | None = None,
+                      contact: str = "auto") -> np.ndarray:
+    """r (secondary coordinates' order) at the full coordinate vector/dict ``coords``;
+    contact: the contact law, as in :func:`solve_secondary`."""
+    ctx = _context(pkg, contact)
     loads = loads or Loads()
     rl = _resolve(ctx, loads)
     _with_gravity(ctx, loads.gravity)
@@ -908,7 +941,19 @@ def _pair_sides(ctx: _Context, p: Mapping[str, Any]) -> tuple[set[int], set[int]
     return {ids[0]}, {ids[1]}, int(m.geom_bodyid[ids[1]])
 
 
+def _ef_contact_forces(ctx: _Context) -> dict[str, ContactForce]:
+    from readysim_mj.knee.ef_forces import pair_loads
+
+    out = {}
+    for name, v in pair_loads(ctx.ef, ctx.data).items():
+        out[name] = ContactForce(name, v["body"], v["total"], float(np.linalg.norm(v["total"])),
+                                 v["medial"], v["lateral"], v["cop"], v["area"], v["n"])
+    return out
+
+
 def _contacts(ctx: _Context) -> dict[str, ContactForce]:
+    if ctx.ef is not None:
+        return _ef_contact_forces(ctx)
     m, d = ctx.model, ctx.data
     out = {}
     res = np.zeros(6)
@@ -1015,6 +1060,7 @@ def solve_secondary(
     x_tol: float = 1e-10,
     max_restarts: int = 3,
     restart_scale: float = 2e-5,
+    contact: str = "auto",
 ) -> Equilibrium:
     """Secondary coordinates in quasi-static equilibrium at ``primary_pose`` under ``loads``.
 
@@ -1027,7 +1073,12 @@ def solve_secondary(
     differences with Broyden updates where that model fails) or "fd". max_step: the longest
     step [m; rad x LENGTH_SCALE]. x_tol: a step shorter than this [m] ends the solve as
     stalled. A stalled solve restarts up to ``max_restarts`` times from the best point
-    perturbed by ``restart_scale`` [m; rad x LENGTH_SCALE] (seeded: deterministic). Returns ``converged=False`` with a reason when it does not converge; raises
+    perturbed by ``restart_scale`` [m; rad x LENGTH_SCALE] (seeded: deterministic).
+    contact: the cartilage contact law the residual balances: "ef" the elastic foundation
+    of the contact meshes (smooth, see :mod:`readysim_mj.knee.ef_forces`), "mujoco"
+    MuJoCo's soft contact of the model's pairs, "auto" (default) "ef" where every pair
+    names two readable contact meshes, else "mujoco" (primitive geoms: already smooth).
+    Returns ``converged=False`` with a reason when it does not converge; raises
     SolverError when the loads pull the joint apart (a coordinate driven to its range limit
     with the residual unbalanced) or the model gives non-finite forces.
     """
@@ -1037,7 +1088,7 @@ def solve_secondary(
     if not (tol_force > 0 and tol_torque > 0):
         raise ModelError(f"tolerances must be positive, found {tol_force}, {tol_torque}")
     loads = loads or Loads()
-    ctx = _context(package)
+    ctx = _context(package, contact)
     base = _primary_vector(ctx, package, {} if primary_pose is None else primary_pose)
     rl = _resolve(ctx, loads)
     _with_gravity(ctx, loads.gravity)
@@ -1052,7 +1103,12 @@ def solve_secondary(
     scale_r = np.where(ctx.rot, 1.0 / LENGTH_SCALE, 1.0)  # residual -> N
     scale_x = np.where(ctx.rot, LENGTH_SCALE, 1.0)  # step -> m
     tol = np.where(ctx.rot, tol_torque, tol_force)
-    probes0 = ctx.cull.probes if ctx.cull is not None else 0
+    def _all_probes() -> int:
+        if ctx.ef is not None:
+            return sum(p.probes for p in ctx.ef.pairs)
+        return ctx.cull.probes if ctx.cull is not None else 0
+
+    probes0 = _all_probes()
     n_eval = 0
     at: list = [None]  # the secondary vector ctx.data holds
 
@@ -1085,7 +1141,13 @@ def solve_secondary(
     def jac_auto(xs: np.ndarray) -> np.ndarray:
         if at[0] is None or not np.array_equal(at[0], xs):
             res(xs)
-        Kc = _contact_stiffness(ctx, jmap_s)  # from the data at xs
+        if ctx.ef is not None:
+            from readysim_mj.knee.ef_forces import ef_stiffness
+
+            Kc = -ef_stiffness(ctx.ef, ctx.model, ctx.data_k,
+                               lambda dd, xv: _set_qpos(ctx, dd, full(xv)), xs, jmap_s)
+        else:
+            Kc = _contact_stiffness(ctx, jmap_s)  # from the data at xs
         # the contact-free part varies slowly: formed once per solve, again after 1 mm of travel
         if jnc[0] is None or float(np.linalg.norm((xs - jnc[1]) * scale_x)) > 0.001:
             jnc[0], jnc[1] = fd_columns(res_nc, xs, res_nc(xs)), xs.copy()
@@ -1241,9 +1303,11 @@ def solve_secondary(
         tol_force=float(tol_force),
         tol_torque=float(tol_torque),
         jacobian=None if J_last is None else np.array(J_last, float),
-        active_pairs=cull.n_active if cull is not None else int(ctx.model.npair),
-        probes=(cull.probes - probes0) if cull is not None else 0,
+        active_pairs=(sum(len(p.near) for p in ctx.ef.pairs if p.near is not None) if ctx.ef is not None
+                      else cull.n_active if cull is not None else int(ctx.model.npair)),
+        probes=_all_probes() - probes0,
         cpu_s=time.process_time() - c0,
+        contact_model=ctx.contact_model,
     )
 
 
@@ -1291,7 +1355,7 @@ def settle_by_simulation(
     residual within tol_force [N] / tol_torque [N m], checked every ``check_every`` steps.
     """
     loads = loads or Loads()
-    ctx = _context(package)
+    ctx = _context(package, "mujoco")  # the simulation integrates MuJoCo's contact
     base = _primary_vector(ctx, package, {} if primary_pose is None else primary_pose)
     rl = _resolve(ctx, loads)
     _with_gravity(ctx, loads.gravity)

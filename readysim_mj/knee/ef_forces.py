@@ -1,0 +1,287 @@
+"""Elastic-foundation cartilage contact as generalized forces, for the quasi-static solver.
+
+MuJoCo's soft contact on the convex prisms of a converted knee reproduces the elastic
+foundation's force (``knee calibrate``) but not its smoothness: one contact per pair of
+4 mm pieces, whose depth and normal jump as pieces enter or the deepest feature switches
+faces, makes the contact force rough on a ~10 um scale, far coarser than the solver's
+0.1 N / 0.01 N m tolerances (at ~1e6 N/m, 0.1 N is 0.1 um). The elastic foundation
+itself (:mod:`readysim_mj.knee.contact_ef`: one ray per casting triangle, ~8.6k on
+lenhart2015's tibial cartilage) is continuous in the pose: each triangle's force keeps
+its own normal and grows from zero pressure at zero depth, so a triangle entering contact
+adds no jump, and the depth is piecewise linear over the target's triangles (kinks of
+~1/1000 of the stiffness each). The solver therefore balances the elastic-foundation
+forces themselves on a contact-free copy of the model (``contact="ef"``, the default where
+every contact pair names two contact meshes whose files can be read); MuJoCo's calibrated
+soft contact remains the model's contact for forward simulation and viewing.
+
+Per pair, the casting mesh's triangles that can touch are kept from a probe (every
+triangle whose centre is within ``max_proximity`` + ``PROBE_DISTANCE`` of the target); the
+probe is renewed after the casting body has moved ``PROBE_DISTANCE / 2`` relative to the
+target (translation plus rotation times the mesh's reach). Each ray first tests the target
+triangle it hit last time (a single Moller-Trumbore test) and searches only when that misses.
+
+The contact stiffness for the Newton step is formed with the hit planes frozen: each
+contacting triangle's depth along its ray to the plane of its hit triangle, a closed form
+in the relative pose, differenced over the secondary coordinates (no ray casting).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import mujoco
+import numpy as np
+
+from readysim_mj.errors import ModelError, ReadySimError
+from readysim_mj.knee import contact_ef as ef
+
+PROBE_DISTANCE = 0.004  # m: beyond max_proximity, kept in a probe's candidate set
+SIDE_LIMIT = 0.00025  # m: rays from farther outside the target's tangent plane are not cast
+_STIFF_STEP = 1e-7  # coordinate units (m, rad): frozen-plane finite differences
+
+__all__ = ["EFPair", "EFContacts", "ef_contacts", "ef_generalized", "ef_stiffness", "PROBE_DISTANCE"]
+
+
+@dataclass
+class EFPair:
+    """One cartilage pair: target and casting meshes (body frames) and the solver's state."""
+
+    name: str
+    target: ef.EFMesh
+    casting: ef.EFMesh
+    index: ef.TriangleIndex
+    target_body: int
+    casting_body: int
+    casting_body_name: str
+    formulation: str
+    lumped: bool
+    min_proximity: float
+    max_proximity: float
+    reach: float  # m: largest distance of a casting centre from its body origin
+    hint: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    near: np.ndarray | None = None
+    near_pose: np.ndarray | None = None
+    last: ef.EFResult | None = None
+    probes: int = 0
+
+
+@dataclass
+class EFContacts:
+    pairs: list[EFPair]
+
+
+def _body(model, name: str, pair: str) -> int:
+    bid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, str(name))
+    if bid < 0:
+        raise ModelError(f"contact pair {pair!r}: body {name!r} is not in the model")
+    return int(bid)
+
+
+def ef_contacts(model, contact_meta: Mapping[str, Any]) -> EFContacts | None:
+    """The elastic-foundation pairs of ``meta['contact']``, or None when a pair names no
+    contact meshes (primitive-geom pairs: MuJoCo's contact is already smooth there) or a
+    mesh file cannot be read (the reason is raised by ``contact="ef"`` callers)."""
+    pairs = list(contact_meta.get("pairs", []) or [])
+    meshes = {m["name"]: m for m in contact_meta.get("meshes", []) or []}
+    if not pairs or not all("target" in p and "casting" in p for p in pairs):
+        return None
+    loaded: dict[str, ef.EFMesh] = {}
+    index: dict[str, ef.TriangleIndex] = {}
+    out = []
+    for p in pairs:
+        for role in ("target", "casting"):
+            n = p[role]
+            if n not in meshes:
+                raise ModelError(f"contact pair {p.get('name')!r}: {role} mesh {n!r} is not in "
+                                 f"meta['contact']['meshes'] ({sorted(meshes)})")
+            if n not in loaded:
+                loaded[n] = ef.load_ef_mesh(meshes[n])
+        tgt, cst = loaded[p["target"]], loaded[p["casting"]]
+        if p["target"] not in index:
+            index[p["target"]] = ef.target_index(tgt)
+        name = str(p.get("name", f"{p['casting']}_on_{p['target']}"))
+        out.append(EFPair(
+            name=name, target=tgt, casting=cst, index=index[p["target"]],
+            target_body=_body(model, meshes[p["target"]]["body"], name),
+            casting_body=_body(model, meshes[p["casting"]]["body"], name),
+            casting_body_name=str(meshes[p["casting"]]["body"]),
+            formulation=str(p.get("elastic_foundation_formulation") or "nonlinear"),
+            lumped=bool(p.get("use_lumped_contact_model", False)),
+            min_proximity=float(p.get("min_proximity") or 0.0),
+            max_proximity=float(p.get("max_proximity") or 0.01),
+            reach=float(np.max(np.linalg.norm(cst.centres, axis=1))) if len(cst.centres) else 0.0,
+            hint=np.full(len(cst.faces), -1, np.int64),
+        ))
+    return EFContacts(out)
+
+
+def try_ef_contacts(model, contact_meta: Mapping[str, Any]) -> tuple[EFContacts | None, str]:
+    """(pairs or None, why not) without raising: for the solver's automatic choice."""
+    try:
+        return ef_contacts(model, contact_meta), ""
+    except ReadySimError as exc:
+        return None, str(exc)
+
+
+def _relative(d, tb: int, cb: int) -> np.ndarray:
+    """4x4 target body <- casting body at the kinematics of ``d``."""
+    ra = d.xmat[tb].reshape(3, 3)
+    rb = d.xmat[cb].reshape(3, 3)
+    T = np.eye(4)
+    T[:3, :3] = ra.T @ rb
+    T[:3, 3] = ra.T @ (d.xpos[cb] - d.xpos[tb])
+    return T
+
+
+def _moved(p: EFPair, T: np.ndarray) -> float:
+    if p.near_pose is None:
+        return np.inf
+    dR = p.near_pose[:3, :3].T @ T[:3, :3]
+    ang = float(np.arccos(np.clip((np.trace(dR) - 1.0) / 2.0, -1.0, 1.0)))
+    return float(np.linalg.norm(T[:3, 3] - p.near_pose[:3, 3])) + ang * p.reach
+
+
+def _probe(p: EFPair, T: np.ndarray) -> None:
+    """Casting triangles that may touch while the pose stays within half PROBE_DISTANCE:
+    the centre within ``ef_contact``'s search reach of a target centre and less than
+    PROBE_DISTANCE outside that target triangle's plane (a centre outside the target moves
+    away from it along its ray, so only penetrating centres hit)."""
+    r, t = T[:3, :3], T[:3, 3]
+    c_t = p.casting.centres @ r.T + t
+    reach = min(p.max_proximity, 0.008) + 0.002 + PROBE_DISTANCE
+    dist, j = p.index.tree.query(c_t, k=1, distance_upper_bound=reach)
+    near = np.flatnonzero(np.isfinite(dist))
+    side = np.einsum("ij,ij->i", c_t[near] - p.index.centres[j[near]], p.index.normals[j[near]])
+    p.near = near[side < PROBE_DISTANCE]
+    p.near_pose = T.copy()
+    p.probes += 1
+
+
+def _pair_result(p: EFPair, d) -> ef.EFResult:
+    T = _relative(d, p.target_body, p.casting_body)
+    if _moved(p, T) > 0.5 * PROBE_DISTANCE:
+        _probe(p, T)
+    res = ef.ef_contact(p.target, p.casting, T, p.formulation, p.lumped, p.min_proximity,
+                        p.max_proximity, index=p.index, subset=p.near, hint=p.hint,
+                        side_limit=SIDE_LIMIT)
+    p.hint = res.target_tri.copy()
+    p.last = res
+    return res
+
+
+def _apply(m, d, p: EFPair, force: np.ndarray, moment: np.ndarray, qfrc: np.ndarray) -> None:
+    """Add the generalized force of a casting-frame force/moment (about the casting origin)
+    on the casting body and its reaction on the target body."""
+    R = d.xmat[p.casting_body].reshape(3, 3)
+    fw, mw = R @ force, R @ moment
+    x0 = d.xpos[p.casting_body].copy()
+    mujoco.mj_applyFT(m, d, fw, mw, x0, p.casting_body, qfrc)
+    mujoco.mj_applyFT(m, d, -fw, -mw, x0, p.target_body, qfrc)
+
+
+def ef_generalized(ec: EFContacts, m, d) -> np.ndarray:
+    """qfrc [nv] of every pair's elastic-foundation contact at the kinematics of ``d``
+    (after mj_inverse or mj_kinematics + mj_comPos); each pair keeps its result in ``last``."""
+    q = np.zeros(m.nv)
+    for p in ec.pairs:
+        res = _pair_result(p, d)
+        if res.force.any():
+            _apply(m, d, p, res.force, res.moment, q)
+    return q
+
+
+@dataclass(frozen=True)
+class _Frozen:
+    c: np.ndarray
+    n: np.ndarray
+    area: np.ndarray
+    h_c: np.ndarray
+    h_t: np.ndarray
+    plane_p: np.ndarray
+    plane_n: np.ndarray
+
+
+def _frozen(p: EFPair) -> _Frozen | None:
+    res = p.last
+    if res is None:
+        return None
+    on = np.flatnonzero(res.target_tri >= 0)
+    if len(on) == 0:
+        return None
+    j = res.target_tri[on]
+    return _Frozen(p.casting.centres[on], p.casting.normals[on], p.casting.areas[on],
+                   p.casting.thickness[on], p.target.thickness[j], p.index.p0[j], p.index.normals[j])
+
+
+def _frozen_force(p: EFPair, fz: _Frozen, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Casting-frame force and moment with each contacting ray's hit plane held fixed."""
+    r, t = T[:3, :3], T[:3, 3]
+    c_t = fz.c @ r.T + t
+    n_t = fz.n @ r.T
+    den = np.einsum("ij,ij->i", fz.plane_n, n_t)
+    safe = np.where(np.abs(den) > 1e-9, den, np.inf)
+    depth = np.einsum("ij,ij->i", fz.plane_n, c_t - fz.plane_p) / safe
+    depth = np.clip(depth, 0.0, None)
+    k_c = ef.layer_modulus(p.casting.elastic_modulus, p.casting.poissons_ratio)
+    k_t = ef.layer_modulus(p.target.elastic_modulus, p.target.poissons_ratio)
+    pr = ef.two_layer_pressure(depth, fz.h_c, fz.h_t, k_c, k_t, p.formulation, p.lumped,
+                               0.5 * (p.casting.elastic_modulus + p.target.elastic_modulus),
+                               0.5 * (p.casting.poissons_ratio + p.target.poissons_ratio))
+    f = -fz.n * (pr * fz.area)[:, None]
+    return f.sum(axis=0), np.cross(fz.c, f).sum(axis=0)
+
+
+def ef_stiffness(ec: EFContacts, m, d, set_state, x: np.ndarray, jmap_s: np.ndarray) -> np.ndarray:
+    """d(jmap_s^T qfrc_ef)/dx at x with frozen hit planes (ns x ns), by forward differences.
+
+    set_state(d, x): writes the secondary vector x into ``d``'s qpos (the rest held);
+    ``d`` is scratch data of ``m``; the pairs' ``last`` results at x define the planes."""
+    frozen = [(p, _frozen(p)) for p in ec.pairs]
+    frozen = [(p, fz) for p, fz in frozen if fz is not None]
+    ns = len(x)
+    if not frozen:
+        return np.zeros((ns, ns))
+
+    def gen(xv: np.ndarray) -> np.ndarray:
+        set_state(d, xv)
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        q = np.zeros(m.nv)
+        for p, fz in frozen:
+            f, mo = _frozen_force(p, fz, _relative(d, p.target_body, p.casting_body))
+            _apply(m, d, p, f, mo, q)
+        return jmap_s.T @ q
+
+    g0 = gen(x)
+    K = np.zeros((ns, ns))
+    for j in range(ns):
+        xp = x.copy()
+        xp[j] += _STIFF_STEP
+        K[:, j] = (gen(xp) - g0) / _STIFF_STEP
+    return K
+
+
+def pair_loads(ec: EFContacts, d, names: Sequence[str] | None = None) -> dict[str, dict[str, Any]]:
+    """Per pair at its last evaluation: total force on the casting body (world, N), normal
+    force on its medial / lateral side (N; side by z of the casting body frame, +z lateral
+    for a right limb), centre of pressure (casting body frame, m), area (m^2), triangles."""
+    out = {}
+    for p in ec.pairs:
+        if names is not None and p.name not in names:
+            continue
+        res = p.last
+        R = d.xmat[p.casting_body].reshape(3, 3)
+        if res is None or not np.any(res.target_tri >= 0):
+            out[p.name] = {"body": p.casting_body_name, "total": np.zeros(3), "medial": 0.0,
+                           "lateral": 0.0, "cop": np.full(3, np.nan), "area": 0.0, "n": 0}
+            continue
+        fn = res.pressure * p.casting.areas
+        side = -1.0 if p.casting_body_name.endswith("_l") else 1.0
+        lateral = side * p.casting.centres[:, 2] > 0
+        out[p.name] = {"body": p.casting_body_name, "total": R @ res.force,
+                       "medial": float(fn[~lateral].sum()), "lateral": float(fn[lateral].sum()),
+                       "cop": np.asarray(res.cop, float), "area": float(res.area),
+                       "n": int(np.count_nonzero(res.target_tri >= 0))}
+    return out
