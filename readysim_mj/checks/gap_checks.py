@@ -83,11 +83,11 @@ def check_gap_twins(ctx: CheckContext) -> CheckResult:
 
 def _real_package(ctx: CheckContext, key: str, model: str, work: str):
     """A package for a real case: --option KEY=DIR, else the folder the knee/IK checks convert
-    into (converted there when absent)."""
+    into (converted there when absent or made by another converter version: checks.packages)."""
     from pathlib import Path
 
+    from readysim_mj.checks.packages import check_package
     from readysim_mj.errors import DataMissingError
-    from readysim_mj.mjcf.build import ConvertOptions, convert_osim
     from readysim_mj.mjcf.package import load_package
 
     given = ctx.options.get(key)
@@ -95,12 +95,10 @@ def _real_package(ctx: CheckContext, key: str, model: str, work: str):
         return load_package(given)
     data = ctx.require_data()
     out = Path(ctx.options.get("work_dir", work)) / model
-    if (out / "readysim.json").is_file():
-        return load_package(out)
     src = data / ("grand_challenge_DM" if model == "DM" else model) / f"{model}.osim"
     if not src.is_file():
         raise DataMissingError(f"the gap-real check needs {src}")
-    return convert_osim(src, out, ConvertOptions(cache_dir=ctx.cache_dir, visual_meshes=False))
+    return check_package(ctx, src, out)
 
 
 def _case_builders(ctx: CheckContext):

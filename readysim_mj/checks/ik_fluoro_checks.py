@@ -28,7 +28,9 @@ SETTLED_DEG = tuple(float(a) for a in np.arange(-5.0, 101.0, 5.0))
 
 
 def _package(ctx: CheckContext, model: str):
-    from readysim_mj.mjcf.build import ConvertOptions, convert_osim
+    """--option package=DIR as it is, else ``model`` converted into work_dir (default
+    /tmp/readysim_ik_fluoro), reconverted when what made it changed (checks.packages)."""
+    from readysim_mj.checks.packages import check_package
     from readysim_mj.mjcf.package import load_package
 
     data = ctx.require_data()
@@ -39,10 +41,7 @@ def _package(ctx: CheckContext, model: str):
     if not src.is_file():
         raise DataMissingError(f"the ik-fluoro check needs {src}")
     out = Path(ctx.options.get("work_dir", "/tmp/readysim_ik_fluoro")) / model
-    if (out / "readysim.json").is_file():
-        return load_package(out)
-    cache = ctx.cache_dir
-    return convert_osim(src, out, ConvertOptions(cache_dir=cache, visual_meshes=False))
+    return check_package(ctx, src, out)
 
 
 def _trials(ctx: CheckContext, model: str):

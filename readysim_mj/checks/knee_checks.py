@@ -11,7 +11,9 @@ from readysim_mj.checks.registry import CheckContext, CheckResult, register
 
 
 def _package(ctx: CheckContext, model: str = "lenhart2015"):
-    from readysim_mj.mjcf.build import ConvertOptions, convert_osim
+    """--option package=DIR as it is, else ``model`` converted into work_dir (default
+    /tmp/readysim_knee_checks), reconverted when what made it changed (checks.packages)."""
+    from readysim_mj.checks.packages import check_package
     from readysim_mj.mjcf.package import load_package
 
     data = ctx.require_data()
@@ -19,11 +21,7 @@ def _package(ctx: CheckContext, model: str = "lenhart2015"):
     if given:
         return load_package(given)
     out = Path(ctx.options.get("work_dir", "/tmp/readysim_knee_checks")) / model
-    if (out / "readysim.json").is_file():
-        return load_package(out)
-    cache = ctx.cache_dir
-    return convert_osim(data / model / f"{model}.osim", out,
-                        ConvertOptions(cache_dir=cache, visual_meshes=False))
+    return check_package(ctx, data / model / f"{model}.osim", out)
 
 
 def _rmse(a: np.ndarray, b: np.ndarray) -> float:

@@ -332,8 +332,9 @@ STANCE_THRESHOLD_N = 20.0
 
 
 def _converted(ctx: CheckContext, folder: str, model: str) -> Any:
-    """The converted package (--option package=DIR, else converted once under work_dir)."""
-    from readysim_mj.mjcf.build import ConvertOptions, convert_osim
+    """The converted package (--option package=DIR, else converted under work_dir and reused
+    while what made it is unchanged: checks.packages)."""
+    from readysim_mj.checks.packages import check_package
     from readysim_mj.mjcf.package import load_package
 
     given = ctx.options.get(f"package_{model}") or ctx.options.get("package")
@@ -343,9 +344,7 @@ def _converted(ctx: CheckContext, folder: str, model: str) -> Any:
     if not src.is_file():
         raise DataMissingError(f"the deformable SO check needs {src}")
     out = Path(ctx.options.get("work_dir", Path(tempfile.gettempdir()) / "readysim_so_checks")) / model
-    if (out / "readysim.json").is_file():
-        return load_package(out)
-    return convert_osim(src, out, ConvertOptions(cache_dir=ctx.cache_dir, visual_meshes=False))
+    return check_package(ctx, src, out)
 
 
 def _stance_inputs(pkg: Any, trc: Path, xml: Path, side_body: str, n_frames: int | None,

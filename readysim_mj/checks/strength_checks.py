@@ -38,14 +38,11 @@ def _package(ctx: CheckContext):
         from readysim_mj.mjcf.default_model import load_default
 
         return load_default(), "default"
-    from readysim_mj.mjcf.build import ConvertOptions, convert_osim
+    from readysim_mj.checks.packages import check_package
 
     data = ctx.require_data()
     out = Path(ctx.options.get("work_dir", "/tmp/readysim_strength_checks")) / which
-    if (out / "readysim.json").is_file():
-        return load_package(out), which
-    return convert_osim(data / which / f"{which}.osim", out,
-                        ConvertOptions(cache_dir=ctx.cache_dir, visual_meshes=False)), which
+    return check_package(ctx, data / which / f"{which}.osim", out), which
 
 
 def _peak(angles: np.ndarray, torque: np.ndarray) -> tuple[float, float]:

@@ -585,30 +585,33 @@ def calibration_figure(cal: StrengthCalibration, path: str | Path) -> Path:
 
 
 def cli_muscles_calibrate(args) -> int:
-    """``readysim-mj muscles calibrate``: calibrate, write package, table (.md) and figure."""
+    """``readysim-mj muscles calibrate``: calibrate, write package, table (.md) and figure.
+
+    Errors are raised as readysim_mj errors, for the CLI's central handler to report."""
     from readysim_mj.checks.registry import find_data_dir
+    from readysim_mj.errors import DataMissingError
     from readysim_mj.mjcf.package import load_package
 
+    anderson = str(args.target).lower() == "anderson"
+    if anderson and (args.mass is None or args.height is None):
+        raise ReadySimError("the Anderson target needs --mass (kg) and --height (m)")
+    pkg = load_package(args.package)
+    if anderson:
+        data = find_data_dir(args.data)
+        if data is None or not data.is_dir():
+            raise DataMissingError("the Anderson target needs the shared data folder (--data DIR)",
+                                   args.data)
+        targets = target_curves(data, args.sex, args.age, args.mass, args.height)
+    else:
+        targets = read_torque_csv(args.target)
+    cal = calibrate_strength(pkg, targets)
+    out = write_calibrated_package(pkg, cal, args.out, quick_fit=bool(getattr(args, "quick_fit", False)))
+    table = Path(out) / "strength_calibration.md"
     try:
-        pkg = load_package(args.package)
-        if str(args.target).lower() == "anderson":
-            if args.mass is None or args.height is None:
-                print("error: the Anderson target needs --mass (kg) and --height (m)")
-                return 2
-            data = find_data_dir(args.data)
-            if data is None:
-                print("error: the Anderson target needs the shared data folder (--data DIR)")
-                return 2
-            targets = target_curves(data, args.sex, args.age, args.mass, args.height)
-        else:
-            targets = read_torque_csv(args.target)
-        cal = calibrate_strength(pkg, targets)
-        out = write_calibrated_package(pkg, cal, args.out, quick_fit=bool(getattr(args, "quick_fit", False)))
-        (Path(out) / "strength_calibration.md").write_text(calibration_table(cal))
-        calibration_figure(cal, Path(out) / "strength_calibration.png")
-    except ReadySimError as e:
-        print(f"error: {e}")
-        return 1
+        table.write_text(calibration_table(cal))
+    except OSError as e:
+        raise ReadySimError(f"cannot write the calibration table ({e.strerror})", table) from None
+    calibration_figure(cal, Path(out) / "strength_calibration.png")
     print(calibration_table(cal))
     print(f"extension RMS {cal.ext_rms_before_nm:.1f} -> {cal.ext_rms_nm:.1f} N m, flexion RMS "
           f"{cal.flex_rms_before_nm:.1f} -> {cal.flex_rms_nm:.1f} N m; wrote {out}")

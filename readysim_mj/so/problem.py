@@ -658,13 +658,23 @@ def _deformable_result(pkg: Any, som: SOModel, kin: Kinematics, id_result: IDRes
 def write_so_result(result: SOResult, out_dir: str | Path, prefix: str = "so") -> dict[str, Path]:
     """Write ``<prefix>_activation.sto``, ``<prefix>_force.sto`` (muscle forces N, reserve
     forces N or N m), ``<prefix>_frames.csv`` (cost, convergence, residuals, time per frame)
-    and ``<prefix>_summary.json``; return the paths."""
+    and ``<prefix>_summary.json``; return the paths.
+
+    Atomic per file and as a set: every file is first written to a hidden temporary file in
+    ``out_dir`` (``.<name>.<random><suffix>``), and only when all are complete are they renamed
+    into place (``os.replace``, the summary last). A failure leaves earlier results as they were
+    and no temporary file behind."""
     import json
+    import os
+    import secrets
 
     from readysim_mj.io.table import Table, write_table
 
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ReadySimError(f"cannot create the output folder ({e.strerror})", out) from None
     t = result.time[:, None]
     paths = {
         "activation": out / f"{prefix}_activation.sto",
@@ -672,49 +682,76 @@ def write_so_result(result: SOResult, out_dir: str | Path, prefix: str = "so") -
         "frames": out / f"{prefix}_frames.csv",
         "summary": out / f"{prefix}_summary.json",
     }
-    write_table(Table(columns=["time", *result.muscle_names, *result.reserve_names],
-                      data=np.hstack([t, result.activation, result.reserve_control]),
-                      header={"name": "Static optimization activations and reserve controls"}),
-                paths["activation"])
-    write_table(Table(columns=["time", *result.muscle_names, *result.reserve_names],
-                      data=np.hstack([t, result.muscle_force, result.reserve_force]),
-                      header={"name": "Static optimization forces (N; reserves N or N m)"}),
-                paths["force"])
-    cols = ["time", "cost", "converged", "frame_ms", *[f"residual_{c}" for c in result.coordinates]]
-    rows = np.hstack([t, result.cost[:, None], result.converged[:, None].astype(float),
-                      1e3 * result.frame_time_s[:, None], result.torque_residual])
-    with open(paths["frames"], "w") as fh:
-        fh.write(",".join(cols) + "\n")
-        for r in rows:
-            fh.write(",".join(repr(float(v)) for v in r) + "\n")
-    if result.mode == "deformable" or np.any(np.isfinite(result.tf_total_n)):
-        paths["secondary"] = out / f"{prefix}_secondary.sto"
-        paths["ligaments"] = out / f"{prefix}_ligament_force.sto"
-        paths["knee"] = out / f"{prefix}_knee_loads.csv"
-        write_table(Table(columns=["time", *result.secondary_names],
-                          data=np.hstack([t, result.secondary]),
-                          header={"name": "Secondary knee coordinates (m, rad)"}, in_degrees=False),
-                    paths["secondary"])
-        write_table(Table(columns=["time", *result.ligament_names],
-                          data=np.hstack([t, result.ligament_force]),
-                          header={"name": "Ligament bundle forces (N)"}), paths["ligaments"])
-        kc = ["time", "converged", "iterations", "tf_total_n", "tf_medial_n", "tf_lateral_n",
-              "pf_total_n", "tf_total_bw", "tf_medial_bw", "tf_lateral_bw", "pf_total_bw",
-              "tf_cop_x", "tf_cop_y", "tf_cop_z", "pf_cop_x", "pf_cop_y", "pf_cop_z",
-              "cpu_ms", *[f"secondary_residual_{c}" for c in result.secondary_names]]
-        kr = np.hstack([t, result.converged[:, None].astype(float),
-                        result.iterations[:, None].astype(float),
-                        np.column_stack([result.tf_total_n, result.tf_medial_n,
-                                         result.tf_lateral_n, result.pf_total_n,
-                                         result.tf_total_bw, result.tf_medial_bw,
-                                         result.tf_lateral_bw, result.pf_total_bw]),
-                        result.tf_cop, result.pf_cop, 1e3 * result.cpu_time_s[:, None],
-                        result.secondary_residual])
-        with open(paths["knee"], "w") as fh:
-            fh.write(",".join(kc) + "\n")
-            for r in kr:
-                fh.write(",".join(repr(float(v)) for v in r) + "\n")
-    paths["summary"].write_text(json.dumps(_plain(result.summary()), indent=2))
+    staged: list[tuple[Path, Path]] = []  # (temporary, final)
+
+    def stage(final: Path, write) -> None:
+        tmp = final.with_name(f".{final.stem}.{secrets.token_hex(4)}{final.suffix}")
+        open(tmp, "x").close()  # created with the umask's permissions, as a plain write would be
+        staged.append((tmp, final))
+        try:
+            write(tmp)
+        except ReadySimError as e:  # name the destination, not the temporary file
+            if e.path != str(tmp):
+                raise
+            raise type(e)(e.message, final, line=e.line, column=e.column, element=e.element) from None
+
+    def csv(cols: list[str], rows: np.ndarray):
+        def write(tmp: Path) -> None:
+            with open(tmp, "w") as fh:
+                fh.write(",".join(cols) + "\n")
+                for r in rows:
+                    fh.write(",".join(repr(float(v)) for v in r) + "\n")
+        return write
+
+    try:
+        stage(paths["activation"], lambda p: write_table(
+            Table(columns=["time", *result.muscle_names, *result.reserve_names],
+                  data=np.hstack([t, result.activation, result.reserve_control]),
+                  header={"name": "Static optimization activations and reserve controls"}), p))
+        stage(paths["force"], lambda p: write_table(
+            Table(columns=["time", *result.muscle_names, *result.reserve_names],
+                  data=np.hstack([t, result.muscle_force, result.reserve_force]),
+                  header={"name": "Static optimization forces (N; reserves N or N m)"}), p))
+        cols = ["time", "cost", "converged", "frame_ms", *[f"residual_{c}" for c in result.coordinates]]
+        rows = np.hstack([t, result.cost[:, None], result.converged[:, None].astype(float),
+                          1e3 * result.frame_time_s[:, None], result.torque_residual])
+        stage(paths["frames"], csv(cols, rows))
+        if result.mode == "deformable" or np.any(np.isfinite(result.tf_total_n)):
+            paths["secondary"] = out / f"{prefix}_secondary.sto"
+            paths["ligaments"] = out / f"{prefix}_ligament_force.sto"
+            paths["knee"] = out / f"{prefix}_knee_loads.csv"
+            stage(paths["secondary"], lambda p: write_table(
+                Table(columns=["time", *result.secondary_names],
+                      data=np.hstack([t, result.secondary]),
+                      header={"name": "Secondary knee coordinates (m, rad)"}, in_degrees=False), p))
+            stage(paths["ligaments"], lambda p: write_table(
+                Table(columns=["time", *result.ligament_names],
+                      data=np.hstack([t, result.ligament_force]),
+                      header={"name": "Ligament bundle forces (N)"}), p))
+            kc = ["time", "converged", "iterations", "tf_total_n", "tf_medial_n", "tf_lateral_n",
+                  "pf_total_n", "tf_total_bw", "tf_medial_bw", "tf_lateral_bw", "pf_total_bw",
+                  "tf_cop_x", "tf_cop_y", "tf_cop_z", "pf_cop_x", "pf_cop_y", "pf_cop_z",
+                  "cpu_ms", *[f"secondary_residual_{c}" for c in result.secondary_names]]
+            kr = np.hstack([t, result.converged[:, None].astype(float),
+                            result.iterations[:, None].astype(float),
+                            np.column_stack([result.tf_total_n, result.tf_medial_n,
+                                             result.tf_lateral_n, result.pf_total_n,
+                                             result.tf_total_bw, result.tf_medial_bw,
+                                             result.tf_lateral_bw, result.pf_total_bw]),
+                            result.tf_cop, result.pf_cop, 1e3 * result.cpu_time_s[:, None],
+                            result.secondary_residual])
+            stage(paths["knee"], csv(kc, kr))
+        summary = json.dumps(_plain(result.summary()), indent=2)
+        stage(paths["summary"], lambda p: p.write_text(summary))
+        for tmp, final in staged:  # all complete: into place, the summary last
+            os.replace(tmp, final)
+    except OSError as e:
+        where = {str(tmp): final for tmp, final in staged}.get(str(e.filename), e.filename or out)
+        raise ReadySimError(f"cannot write the static optimisation result ({e.strerror or e})",
+                            where) from None
+    finally:
+        for tmp, _ in staged:
+            tmp.unlink(missing_ok=True)
     return paths
 
 

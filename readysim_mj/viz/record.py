@@ -703,19 +703,37 @@ def record(
 
     ``measured`` maps a contact pair name to (time (k,) s, force (k,) BW), drawn beside the
     model's contact force. Returns the path written.
+
+    Atomic: the recording is written to a hidden temporary file beside ``path``
+    (``.<stem>.<random><suffix>``) and renamed over ``path`` only once complete, so a failure
+    leaves an earlier recording as it was and no temporary file behind.
     """
+    import os
+
+    path = Path(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ReadySimError(f"cannot write the recording ({e.strerror})", path) from None
+    tmp = path.with_name(f".{path.stem}.{uuid.uuid4().hex[:8]}{path.suffix}")
     gc_was_on = gc.isenabled()
     gc.disable()  # thousands of small Arrow objects: the cyclic collector's passes cost more than the work
     try:
-        return _record(package, frames, path, measured=measured, application_id=application_id,
-                       contact_geoms=contact_geoms)
+        _record(package, frames, tmp, measured=measured, application_id=application_id,
+                contact_geoms=contact_geoms, shown=path)
+        os.replace(tmp, path)
+    except OSError as e:
+        raise ReadySimError(f"cannot write the recording ({e.strerror or e})", path) from None
     finally:
         if gc_was_on:
             gc.enable()
+        tmp.unlink(missing_ok=True)
+    return path
 
 
 def _record(package, frames: RecordFrames, path: str | Path, *, measured, application_id: str,
-            contact_geoms: bool) -> Path:
+            contact_geoms: bool, shown: Path | None = None) -> Path:
+    """Write the recording to ``path`` (``shown``: the path error messages name)."""
     import mujoco
     import rerun as rr
 
@@ -770,7 +788,7 @@ def _record(package, frames: RecordFrames, path: str | Path, *, measured, applic
         mesh_rgba = _mesh_colour(package, contact_geoms)
         rec.save(path, default_blueprint=blueprint(knee_contents, plot_groups, mesh_rgba))
     except Exception as e:  # rerun raises its own errors for unwritable paths
-        raise ReadySimError(f"cannot write the recording: {e}", path) from None
+        raise ReadySimError(f"cannot write the recording: {e}", shown or path) from None
     stream = rec
     stream.log("/world", rr.ViewCoordinates.RIGHT_HAND_Y_UP, static=True)
     rec = _Sink(stream, times)
