@@ -79,6 +79,27 @@ def _body(model, name: str, pair: str) -> int:
     return int(bid)
 
 
+_MESHES: dict[str, tuple[ef.EFMesh, ef.TriangleIndex]] = {}
+
+
+def _mesh(mesh_meta: Mapping[str, Any]) -> tuple[ef.EFMesh, ef.TriangleIndex]:
+    """The EFMesh and its ray-casting index of a contact-mesh entry (cached per process by
+    the entry's content: files, scale, pose, layer properties)."""
+    import json
+
+    key = json.dumps({k: v for k, v in mesh_meta.items() if k not in ("geoms", "face_piece",
+                                                                   "piece_component", "piece_sag")},
+                     sort_keys=True, default=str)
+    hit = _MESHES.get(key)
+    if hit is None:
+        m = ef.load_ef_mesh(dict(mesh_meta))
+        hit = (m, ef.target_index(m))
+        if len(_MESHES) > 16:
+            _MESHES.clear()
+        _MESHES[key] = hit
+    return hit
+
+
 def ef_contacts(model, contact_meta: Mapping[str, Any]) -> EFContacts | None:
     """The elastic-foundation pairs of ``meta['contact']``, or None when a pair names no
     contact meshes (primitive-geom pairs: MuJoCo's contact is already smooth there) or a
@@ -87,8 +108,6 @@ def ef_contacts(model, contact_meta: Mapping[str, Any]) -> EFContacts | None:
     meshes = {m["name"]: m for m in contact_meta.get("meshes", []) or []}
     if not pairs or not all("target" in p and "casting" in p for p in pairs):
         return None
-    loaded: dict[str, ef.EFMesh] = {}
-    index: dict[str, ef.TriangleIndex] = {}
     out = []
     for p in pairs:
         for role in ("target", "casting"):
@@ -96,14 +115,11 @@ def ef_contacts(model, contact_meta: Mapping[str, Any]) -> EFContacts | None:
             if n not in meshes:
                 raise ModelError(f"contact pair {p.get('name')!r}: {role} mesh {n!r} is not in "
                                  f"meta['contact']['meshes'] ({sorted(meshes)})")
-            if n not in loaded:
-                loaded[n] = ef.load_ef_mesh(meshes[n])
-        tgt, cst = loaded[p["target"]], loaded[p["casting"]]
-        if p["target"] not in index:
-            index[p["target"]] = ef.target_index(tgt)
+        tgt, tidx = _mesh(meshes[p["target"]])
+        cst, _ = _mesh(meshes[p["casting"]])
         name = str(p.get("name", f"{p['casting']}_on_{p['target']}"))
         out.append(EFPair(
-            name=name, target=tgt, casting=cst, index=index[p["target"]],
+            name=name, target=tgt, casting=cst, index=tidx,
             target_body=_body(model, meshes[p["target"]]["body"], name),
             casting_body=_body(model, meshes[p["casting"]]["body"], name),
             casting_body_name=str(meshes[p["casting"]]["body"]),

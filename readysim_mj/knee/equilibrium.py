@@ -520,6 +520,7 @@ class _Context:
     data_k: Any = None  # scratch data for the elastic-foundation stiffness
     contact_model: str = "mujoco"  # "ef" or "mujoco": the contact law the residual balances
     contact_note: str = ""  # why "auto" fell back to MuJoCo's contact
+    contact_src: Any = None  # the meta['contact'] object the context was built from
 
 
 _CACHE: dict[tuple, _Context] = {}
@@ -564,7 +565,7 @@ def _context(pkg, contact: str = "auto") -> _Context:
         raise ModelError(f"contact must be one of {CONTACT_MODELS}, found {contact!r}")
     key = (id(pkg.model), secondary_names(meta), contact)
     ctx = _CACHE.get(key)
-    if ctx is not None and ctx.source is pkg.model:
+    if ctx is not None and ctx.source is pkg.model and ctx.contact_src is meta.get("contact"):
         return ctx
     cmap = pkg.coordinate_map()
     names = secondary_names(meta)
@@ -635,6 +636,7 @@ def _context(pkg, contact: str = "auto") -> _Context:
     if all(n in carriers and n not in dependent for n in names):
         ctx.sec_adr = np.array([carriers[n] for n in names], int)
     ctx.model_full = model_full
+    ctx.contact_src = meta.get("contact")
     if efc is not None:
         ctx.ef, ctx.data_k, ctx.contact_model = efc, mujoco.MjData(model), "ef"
     else:

@@ -57,9 +57,10 @@ A frame that does not converge in ``max_outer`` iterations returns its best iter
 :func:`readysim_mj.parallel.run_frames` (model loaded once per worker; a frame warm-starts from
 its predecessor in the chunk), so the results do not depend on the executor.
 
-The static forces are evaluated on this module's own copy of the package's model (contacts
-on, every explicit pair; ~4.6 ms an evaluation on lenhart2015), not through the knee solver's
-private state.
+The static forces are evaluated on this module's own copy of the package's model, not
+through the knee solver's private state, with the knee solver's contact law: the elastic
+foundation of the contact meshes (:mod:`readysim_mj.knee.ef_forces`) where every pair names
+two, else MuJoCo's contact of the model's pairs (every explicit pair).
 """
 
 from __future__ import annotations
@@ -97,6 +98,8 @@ STEP_WEIGHT = 10.0  # cost weight on the secondary step (per m): keeps the QP st
 SLACK_WEIGHT = 30.0  # cost weight on the secondary rows' slack (per N)
 SETTLE_FAR_DA = 0.05  # activation change above which the knee solve is capped (equilibrate)
 SETTLE_ITER_FAR = 20  # its iteration cap there
+SETTLE_RESTARTS = 1  # perturbed restarts of a knee solve that stalls (equilibrate)
+FORCE_PASSES = 3  # re-settles under the tensions at the settled pose (equilibrate)
 ADAPT_TRUST_EQ = False  # adapt the predicted-step trust region to K's prediction quality
 TRUST_MIN_EQ = 5e-5  # m: the smallest trust region on the predicted step (equilibrate)
 FEASIBLE_STALL = 10  # equilibrate: feasible linearisations without settled activations -> stop
@@ -201,6 +204,7 @@ class _KneeModel:
     pairs: list[tuple[str, int, int]]  # (name, target mesh index, casting mesh index)
     geom_mesh: np.ndarray
     mesh_body: list[int]
+    ef: Any = None  # EFContacts: the elastic-foundation contact, on a model with contact off
 
 
 _KNEE_CACHE: dict[int, tuple[Any, _KneeModel]] = {}
@@ -210,10 +214,16 @@ def _knee_model(pkg: Any) -> _KneeModel:
     hit = _KNEE_CACHE.get(id(pkg.model))
     if hit is not None and hit[0] is pkg.model:
         return hit[1]
+    from readysim_mj.knee.ef_forces import try_ef_contacts
     from readysim_mj.knee.ligaments import ligament_tendon_ids
 
     model = pkg.model.__copy__()
     model.opt.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_GRAVITY)
+    # the same contact law as the knee solver's default ("auto"): the elastic foundation of
+    # the contact meshes where every pair names two, MuJoCo's soft contact otherwise
+    efc, _ = try_ef_contacts(model, pkg.meta.get("contact") or {})
+    if efc is not None:
+        model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
     ligs = tuple(lg["name"] for lg in pkg.meta.get("ligaments", []))
     lig_ids = ligament_tendon_ids(model, list(ligs)) if ligs else np.zeros((0, 2), int)
     cmeta = pkg.meta.get("contact") or {}
@@ -245,7 +255,7 @@ def _knee_model(pkg: Any) -> _KneeModel:
         else:
             pairs.append((str(p["name"]), idx.get(p.get("target"), -1), idx.get(p.get("casting"), -1)))
     km = _KneeModel(model, mujoco.MjData(model), pkg.coordinate_map(), lig_ids, ligs, pairs,
-                    geom_mesh, mesh_body)
+                    geom_mesh, mesh_body, efc)
     if len(_KNEE_CACHE) > 4:
         _KNEE_CACHE.clear()
     _KNEE_CACHE[id(pkg.model)] = (pkg.model, km)
@@ -269,8 +279,15 @@ class ContactLoad:
 
 
 def _contact_loads(km: _KneeModel) -> dict[str, ContactLoad]:
-    """Per contact pair, from the contacts of ``km.data`` (after mj_inverse)."""
+    """Per contact pair, from the contacts of ``km.data`` (after mj_inverse), or from the
+    elastic foundation's last evaluation."""
     m, d = km.model, km.data
+    if km.ef is not None:
+        from readysim_mj.knee.ef_forces import pair_loads
+
+        return {n: ContactLoad(float(np.linalg.norm(v["total"])), v["medial"], v["lateral"],
+                               v["cop"], v["n"], v["total"], v["body"])
+                for n, v in pair_loads(km.ef, d).items()}
     res = np.zeros(6)
     key = {frozenset((t, c)): (n, c) for n, t, c in km.pairs}
     items: dict[str, list] = {n: [] for n, _, _ in km.pairs}
@@ -337,7 +354,12 @@ class _Static:
         d.qvel[:] = 0.0
         d.qacc[:] = 0.0
         mujoco.mj_inverse(m, d)
-        tau = self.jmap.T @ d.qfrc_inverse
+        if self.km.ef is not None:
+            from readysim_mj.knee.ef_forces import ef_generalized
+
+            tau = self.jmap.T @ (d.qfrc_inverse - ef_generalized(self.km.ef, m, d))
+        else:
+            tau = self.jmap.T @ d.qfrc_inverse
         TJ = tendon_jacobian(m, d)[self.dm.som.tendon_ids]
         return tau, TJ @ self.jmap
 
@@ -656,13 +678,24 @@ def _equilibrate_loop(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, qs:
         dq = relax * dq
         Fn = x[:nm] * mats["F1"] + mats["P"]
         # far from the fixed point an approximate equilibrium serves: cap the knee solver
-        kw = {"max_iter": SETTLE_ITER_FAR, "max_restarts": 0} if da > SETTLE_FAR_DA else {}
+        kw = ({"max_iter": SETTLE_ITER_FAR, "max_restarts": 0} if da > SETTLE_FAR_DA
+              else {"max_restarts": SETTLE_RESTARTS})
         eq = _settle(dm, q, extra, Fn, np.clip(qs + dq, dm.lower, dm.upper), **kw)
-        if not eq.converged and not kw:  # try from the current point too
-            eq2 = _settle(dm, q, extra, Fn, qs)
+        if not eq.converged and da <= SETTLE_FAR_DA:  # try from the current point too
+            eq2 = _settle(dm, q, extra, Fn, qs, **kw)
             if eq2.residual_norm < eq.residual_norm:
                 eq = eq2
         qn = np.clip(np.asarray(eq.secondary, float), dm.lower, dm.upper)
+        # the tensions at fixed activations depend on the secondary pose (fibre lengths):
+        # re-settle under the tensions at the settled pose until the two agree
+        for _ in range(FORCE_PASSES):
+            if not eq.converged:
+                break
+            F2, _, rs2 = residual(state(qn), x)
+            if float(np.max(np.abs(rs2) / tol_s)) <= 1.0:
+                break
+            eq = _settle(dm, q, extra, F2, qn, **kw)
+            qn = np.clip(np.asarray(eq.secondary, float), dm.lower, dm.upper)
         # the trust region on the predicted secondary step follows how well K predicted it
         pred = float(np.max(np.abs(dq * scale)))
         miss = float(np.max(np.abs((qn - qs - dq) * scale)))

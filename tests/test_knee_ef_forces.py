@@ -1,0 +1,179 @@
+"""The knee solver's elastic-foundation contact (readysim_mj.knee.ef_forces), on a sphere pressed
+into a flat sheet by a tendon spring: Hertz-like closed form for the linear two-layer law."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pytest
+
+from readysim_mj.errors import ModelError, ReadySimError
+from readysim_mj.knee.contact_ef import layer_modulus
+from readysim_mj.knee.equilibrium import Loads, evaluate_residual, solve_secondary
+from readysim_mj.mjcf.package import ModelPackage
+
+R = 0.03  # m: sphere radius of the cap
+H = 0.002  # m: each layer's thickness
+E, NU = 1e6, 0.45
+K_T = 1000.0  # N/m tendon spring
+L0 = 0.9  # m: the spring pulls the cap down with ~100 N
+
+
+def _write_obj(path, v, f) -> None:
+    with open(path, "w") as fh:
+        fh.writelines(f"v {a:.9f} {b:.9f} {c:.9f}\n" for a, b, c in v)
+        fh.writelines(f"f {i + 1} {j + 1} {k + 1}\n" for i, j, k in f)
+
+
+def _grid(half: float, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """A flat square sheet in z = 0, normals +z (counter-clockwise seen from above)."""
+    s = np.linspace(-half, half, n + 1)
+    xx, yy = np.meshgrid(s, s, indexing="ij")
+    v = np.column_stack([xx.ravel(), yy.ravel(), np.zeros(xx.size)])
+    f = []
+    for i in range(n):
+        for j in range(n):
+            a, b, c, d = i * (n + 1) + j, (i + 1) * (n + 1) + j, (i + 1) * (n + 1) + j + 1, i * (n + 1) + j + 1
+            f += [(a, b, c), (a, c, d)]
+    return v, np.array(f)
+
+
+def _cap(theta_max: float, n_theta: int, n_phi: int) -> tuple[np.ndarray, np.ndarray]:
+    """The lower cap of a sphere of radius R centred at (0, 0, R): outward normals (down)."""
+    v = [(0.0, 0.0, 0.0)]
+    for i in range(1, n_theta + 1):
+        th = theta_max * i / n_theta
+        for k in range(n_phi):
+            ph = 2 * np.pi * k / n_phi
+            v.append((R * np.sin(th) * np.cos(ph), R * np.sin(th) * np.sin(ph), R - R * np.cos(th)))
+    f = []
+    for k in range(n_phi):
+        f.append((0, 1 + (k + 1) % n_phi, 1 + k))
+    for i in range(1, n_theta):
+        r0, r1 = 1 + (i - 1) * n_phi, 1 + i * n_phi
+        for k in range(n_phi):
+            k1 = (k + 1) % n_phi
+            f += [(r0 + k, r0 + k1, r1 + k1), (r0 + k, r1 + k1, r1 + k)]
+    v, f = np.array(v), np.array(f)
+    tri = v[f]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    if n[:, 2].mean() > 0:  # make them point away from the centre (down at the pole)
+        f = f[:, ::-1]
+    return v, f
+
+
+def _package(tmp_path) -> ModelPackage:
+    spec = mujoco.MjSpec()
+    spec.compiler.degree = False
+    spec.option.gravity = [0.0, 0.0, 0.0]
+    w = spec.worldbody
+    w.add_site(name="anchor", pos=[0.0, 0.0, -1.0])
+    plate = w.add_body(name="plate", pos=[0, 0, 0])
+    plate.add_geom(name="plate_g", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.02, 0.02, 0.001],
+                   pos=[0, 0, -0.001], contype=0, conaffinity=0, mass=1.0)
+    cap = w.add_body(name="cap", pos=[0, 0, 0])
+    cap.add_joint(name="x", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[1, 0, 0], range=[-0.05, 0.05])
+    cap.add_joint(name="z", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[0, 0, 1], range=[-0.01, 0.05])
+    cap.add_geom(name="cap_g", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[R, 0, 0], pos=[0, 0, R],
+                 contype=0, conaffinity=0, mass=0.5)
+    cap.add_site(name="centre")
+    t = spec.add_tendon(name="spring")
+    t.wrap_site("centre")
+    t.wrap_site("anchor")
+    t.stiffness = [K_T, 0.0, 0.0]
+    t.springlength = [L0, L0]
+    model = spec.compile()
+    _write_obj(tmp_path / "plate.obj", *_grid(0.02, 40))
+    _write_obj(tmp_path / "cap.obj", *_cap(0.6, 30, 48))
+    layer = {"thickness": H, "use_variable_thickness": False, "elastic_modulus": E, "poissons_ratio": NU}
+    meta = {
+        "coordinates": [
+            {"name": n, "joint": n, "motion_type": "translational", "range": r, "default": 0.0,
+             "role": "secondary"} for n, r in (("x", [-0.05, 0.05]), ("z", [-0.01, 0.05]))
+        ],
+        "joints": [{"joint": n, "coordinate": n, "function": None} for n in ("x", "z")],
+        "contact": {
+            "meshes": [{"name": "cap_cart", "body": "cap", "mesh_file": str(tmp_path / "cap.obj"), **layer},
+                       {"name": "plate_cart", "body": "plate", "mesh_file": str(tmp_path / "plate.obj"),
+                        **layer}],
+            "pairs": [{"name": "c", "target": "cap_cart", "casting": "plate_cart",
+                       "elastic_foundation_formulation": "linear", "min_proximity": 0.0,
+                       "max_proximity": 0.01}],
+        },
+    }
+    return ModelPackage(path=None, model=model, spec=spec, meta=meta)
+
+
+@pytest.fixture(scope="module")
+def cap(tmp_path_factory):
+    return _package(tmp_path_factory.mktemp("ef"))
+
+
+def _analytic_depth(force: float) -> float:
+    """Linear two-layer law p = K d / (2 H) on a paraboloid: F = (K / 2H) pi R delta^2."""
+    k = float(layer_modulus(E, NU))
+    return float(np.sqrt(force * 2 * H / (k * np.pi * R)))
+
+
+def test_sphere_on_sheet_matches_the_closed_form(cap):
+    e = solve_secondary(cap, None, init={"x": 0.0005, "z": 0.0}, contact="ef")
+    assert e.converged and e.contact_model == "ef", e.reason
+    delta = -e.coordinate("z")
+    spring = K_T * (1.0 - delta - L0)
+    c = e.contacts["c"]
+    # in equilibrium the contact carries the spring (exactly, to the solver's tolerance) ...
+    assert c.magnitude == pytest.approx(spring, abs=0.2)
+    assert c.total[2] < 0  # the cap pushes the sheet (the casting body) down
+    # ... and the depth is the closed form's within the meshes' discretisation
+    assert delta == pytest.approx(_analytic_depth(spring), rel=0.03)
+    assert abs(e.coordinate("x")) < 1e-4
+    assert np.all(np.isfinite(c.cop)) and abs(c.cop[0]) < 5e-4 and abs(c.cop[1]) < 5e-4
+    a = np.sqrt(2 * R * delta)  # contact radius of the paraboloid
+    assert c.area == pytest.approx(np.pi * a * a, rel=0.1)
+    assert c.medial + c.lateral == pytest.approx(c.magnitude, rel=0.01)
+
+
+def test_residual_is_history_free_and_smooth(cap):
+    """Hints and candidate sets are speed-ups only: the residual at a pose does not depend on
+    the poses visited before, and it is smooth on the micrometre scale."""
+    q0 = np.array([0.0003, -0.0009])
+    r0 = evaluate_residual(cap, q0, contact="ef")
+    for z in (-0.0002, -0.0015, 0.004, -0.0009):
+        evaluate_residual(cap, np.array([0.001, z]), contact="ef")
+    np.testing.assert_array_equal(evaluate_residual(cap, q0, contact="ef"), r0)
+    zs = -0.0009 + np.linspace(-5e-6, 5e-6, 21)
+    rz = np.array([evaluate_residual(cap, np.array([0.0003, z]), contact="ef")[1] for z in zs])
+    second = np.diff(rz, 2)
+    slope = np.diff(rz).mean()
+    assert np.max(np.abs(second)) < 0.05 * abs(slope)
+
+
+def test_frozen_plane_stiffness_matches_finite_differences(cap):
+    e = solve_secondary(cap, None, init={"x": 0.0, "z": -0.0005}, contact="ef")
+    assert e.jacobian is not None
+    x = e.secondary.copy()
+    h = 1e-6
+    J = np.zeros((2, 2))
+    for j in range(2):
+        xp = x.copy()
+        xp[j] += h
+        J[:, j] = (evaluate_residual(cap, xp, contact="ef") - evaluate_residual(cap, x, contact="ef")) / h
+    assert e.jacobian[1, 1] == pytest.approx(J[1, 1], rel=0.05)
+
+
+def test_contact_mode_is_checked(cap):
+    with pytest.raises(ModelError, match="contact must be one of"):
+        solve_secondary(cap, None, contact="hertz")
+    nomesh = ModelPackage(path=None, model=cap.model, spec=cap.spec,
+                          meta={k: v for k, v in cap.meta.items() if k != "contact"})
+    with pytest.raises(ModelError, match="contact='ef' needs contact pairs"):
+        solve_secondary(nomesh, None, contact="ef")
+    broken = dict(cap.meta)
+    broken["contact"] = {**cap.meta["contact"],
+                         "meshes": [dict(m, mesh_file="/nonexistent/cap.obj") for m in cap.meta["contact"]["meshes"]]}
+    bad = ModelPackage(path=None, model=cap.model, spec=cap.spec, meta=broken)
+    with pytest.raises(ReadySimError, match="cap.obj"):
+        solve_secondary(bad, None, contact="ef")
+    # "auto" falls back to MuJoCo's contact (none in this model) and says which law it used
+    e = solve_secondary(bad, None, Loads(), init={"x": 0.0, "z": 0.02}, contact="auto", max_iter=1)
+    assert e.contact_model == "mujoco"
