@@ -265,9 +265,13 @@ def knee_equilibrium_bench(ctx: CheckContext) -> CheckResult:
         "simulation_tol_force_N": tol_f,
         "simulation_tol_torque_Nm": tol_t,
         "ratio_vs_simulation": sim.wall_s / solve_t,
+        "contact_model": e.contact_model,
     }
     notes = [f"converged: every |r| <= {e.tol_force:g} N / {e.tol_torque:g} N m; times are wall clock "
-             "(sweep_cpu_* in process CPU time, for loaded machines)"]
+             "(sweep_cpu_* in process CPU time, for loaded machines)",
+             f"the solver balances contact_model={e.contact_model!r} ('ef': the elastic foundation of "
+             "the contact meshes); the simulation integrates MuJoCo's soft contact of the same pairs "
+             "(the law it is calibrated to reproduce) and runs to the same residual on its own law"]
     if not sim.converged:
         notes.append("ratio is a lower bound: the simulation did not reach the residual in its time")
     return CheckResult(metrics, {"solve_median_ms": ("<=", 20.0), "ratio_vs_simulation": (">=", 10.0)}, notes)
