@@ -1156,6 +1156,12 @@ def solve_secondary(
         return jnc[0] + Kc
 
     def jac_fd(xs: np.ndarray, r0: np.ndarray) -> np.ndarray:
+        if ctx.ef is not None:
+            # the elastic foundation's frozen-plane stiffness is the contact's own tangent
+            # (exact but for triangles entering or leaving contact): a fresh contact-free
+            # part beside it costs ~1 ms, full differences ~11 contact evaluations (~0.3 s)
+            jnc[0] = None
+            return jac_auto(xs)
         J = fd_columns(lambda xp: res(xp)[0], xs, r0)
         return J
 
