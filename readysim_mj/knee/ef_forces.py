@@ -39,6 +39,7 @@ from readysim_mj.knee import contact_ef as ef
 
 PROBE_DISTANCE = 0.004  # m: beyond max_proximity, kept in a probe's candidate set
 SIDE_LIMIT = 0.00025  # m: rays from farther outside the target's tangent plane are not cast
+BAND_SLACK = 0.0005  # m: allowance of the probe-time planes (see _band)
 _STIFF_STEP = 1e-7  # coordinate units (m, rad): frozen-plane finite differences
 
 __all__ = ["EFPair", "EFContacts", "ef_contacts", "ef_generalized", "ef_stiffness", "PROBE_DISTANCE"]
@@ -62,6 +63,7 @@ class EFPair:
     reach: float  # m: largest distance of a casting centre from its body origin
     hint: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     near: np.ndarray | None = None
+    near_tri: np.ndarray | None = None  # target triangle nearest each candidate at the probe
     near_pose: np.ndarray | None = None
     last: ef.EFResult | None = None
     probes: int = 0
@@ -170,9 +172,23 @@ def _probe(p: EFPair, T: np.ndarray) -> None:
     dist, j = p.index.tree.query(c_t, k=1, distance_upper_bound=reach)
     near = np.flatnonzero(np.isfinite(dist))
     side = np.einsum("ij,ij->i", c_t[near] - p.index.centres[j[near]], p.index.normals[j[near]])
-    p.near = near[side < PROBE_DISTANCE]
+    keep = side < PROBE_DISTANCE
+    p.near = near[keep]
+    p.near_tri = j[near][keep]
     p.near_pose = T.copy()
     p.probes += 1
+
+
+def _band(p: EFPair, T: np.ndarray) -> np.ndarray:
+    """The probe's candidates still within SIDE_LIMIT + BAND_SLACK outside the plane of the
+    target triangle nearest them at the probe: within the probe's validity (a relative motion
+    of PROBE_DISTANCE / 2) that plane departs from the surface under the centre by
+    < (PROBE_DISTANCE / 2)^2 / (2 x 20 mm) = 0.1 mm, so a centre left out is more than
+    SIDE_LIMIT outside the surface and ``ef_contact`` would not cast it either."""
+    r, t = T[:3, :3], T[:3, 3]
+    c_t = p.casting.centres[p.near] @ r.T + t
+    side = np.einsum("ij,ij->i", c_t - p.index.centres[p.near_tri], p.index.normals[p.near_tri])
+    return p.near[side < SIDE_LIMIT + BAND_SLACK]
 
 
 def _pair_result(p: EFPair, d) -> ef.EFResult:
@@ -180,7 +196,7 @@ def _pair_result(p: EFPair, d) -> ef.EFResult:
     if _moved(p, T) > 0.5 * PROBE_DISTANCE:
         _probe(p, T)
     res = ef.ef_contact(p.target, p.casting, T, p.formulation, p.lumped, p.min_proximity,
-                        p.max_proximity, index=p.index, subset=p.near, hint=p.hint,
+                        p.max_proximity, index=p.index, subset=_band(p, T), hint=p.hint,
                         side_limit=SIDE_LIMIT)
     p.hint = res.target_tri.copy()
     p.last = res
