@@ -235,3 +235,22 @@ def test_equilibrate_and_sqp_agree_and_bad_method_raises() -> None:
     np.testing.assert_allclose(a["muscle_force"], b["muscle_force"], rtol=0.05, atol=1.0)
     with pytest.raises(ReadySimError, match="method"):
         solve_frame_deformable(*args, method="newton")
+
+
+def test_frame_cpu_budget_stops_a_frame_and_says_so() -> None:
+    """A zero CPU budget stops the alternation after its first linearisation; the frame is
+    flagged (never reported converged unless that one linearisation converged) with the reason."""
+    from dataclasses import replace
+
+    pkg = _slider_pendulum()
+    kin = _kin(2)
+    idr = inverse_dynamics(pkg, kin)
+    full = deformable_model(pkg, None, SOSettings(mode="deformable"))
+    a = solve_frame_deformable(full, kin.q[1], kin.qdot[1], idr.generalized_forces[1])
+    dm = deformable_model(pkg, None, SOSettings(mode="deformable", frame_cpu_limit_s=0.0))
+    b = solve_frame_deformable(dm, kin.q[1], kin.qdot[1], idr.generalized_forces[1])
+    assert int(b["iterations"]) <= 1
+    if int(a["iterations"]) > 1:
+        assert not bool(b["converged"])
+        assert "time budget" in str(b["status"]) or str(b["status"]).startswith("equilibrium met")
+    assert replace(SOSettings(), frame_cpu_limit_s=None).frame_cpu_limit_s is None

@@ -617,6 +617,8 @@ def _equilibrate_loop(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, qs:
     rscale = np.where(dm.rot, 1.0 / _LS, 1.0)
     tol_s = np.where(dm.rot, st.eq_tol_torque, st.eq_tol_force)
     lo_x, hi_x = som.min_control.copy(), som.max_control.copy()
+    c_start = _time.process_time()
+    limit = st.frame_cpu_limit_s
     S = state(qs)
     F = x[:nm] * S["mats"]["F1"] + S["mats"]["P"]
     eq = _settle(dm, q, extra, F, qs)
@@ -629,6 +631,10 @@ def _equilibrate_loop(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, qs:
     trust = TRUST0 if ADAPT_TRUST_EQ else TRUST_MAX
     feasible, feas_best = 0, (np.inf, None)
     while it < st.max_outer:
+        if limit is not None and it > 0 and _time.process_time() - c_start > limit:
+            reason = (f"time budget: {limit:g} s CPU (SOSettings.frame_cpu_limit_s) used after "
+                      f"{it} linearisations")
+            break
         it += 1
         S = state(qs)
         F, rp, rs = residual(S, x)
@@ -710,7 +716,7 @@ def _equilibrate_loop(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, qs:
                   f"{it} linearisations: QP proposal change {feas_best[0]:.3g} >= "
                   f"tol_activation {st.tol_activation:g}")
     _, qs, x, F, rp, rs, cost = best
-    if not converged and reason.startswith("no convergence"):
+    if not converged and reason.startswith(("no convergence", "time budget")):
         reason += (f" (equilibrate: secondary residual {np.max(np.abs(rs) / tol_s):.3g} x tol, "
                    f"primary {np.max(np.abs(rp), initial=0.0):.3g}, QP {status})")
     return qs, x, F, rp, rs, converged, reason, it, cost

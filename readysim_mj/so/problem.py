@@ -158,7 +158,10 @@ class SOSettings:
     (N m or N); executor/workers: how the frames run (``readysim_mj.parallel.run_frames``:
     'serial', 'process', 'dask', 'dask://HOST:PORT'); cold_start: where a frame without a
     predecessor starts its secondary coordinates: 'default' (the package's neutral values, clear
-    of the marker fit's penetrations) or 'kinematics' (the given q)."""
+    of the marker fit's penetrations) or 'kinematics' (the given q); frame_cpu_limit_s: a
+    deformable frame that has used this much process CPU time stops and returns its best
+    iterate flagged unconverged ("time budget", None: no limit), so one hard frame cannot hold
+    a run for hours."""
 
     cost: str = "activation"
     exponent: float = 2.0
@@ -177,6 +180,7 @@ class SOSettings:
     executor: str = "serial"
     workers: int | None = None
     cold_start: str = "kinematics"
+    frame_cpu_limit_s: float | None = 300.0
 
 
 @dataclass(frozen=True, eq=False)
