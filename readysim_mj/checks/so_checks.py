@@ -411,8 +411,10 @@ def validate_so_healthy(ctx: CheckContext) -> CheckResult:
     step = int(ctx.options.get("step", 4))  # 200 Hz markers -> 50 Hz
     inp = _stance_inputs(pkg, root / f"{LENHART_TRIAL}.trc", root / f"{LENHART_TRIAL}_ext_loads.xml",
                          "calcn_r", 4 if ctx.quick else None, step)
+    budget = ctx.options.get("frame_cpu_limit_s")
     settings = SOSettings(mode="deformable", executor=str(ctx.options.get("executor", "serial")),
-                          workers=int(ctx.options["workers"]) if "workers" in ctx.options else None)
+                          workers=int(ctx.options["workers"]) if "workers" in ctx.options else None,
+                          **({} if budget is None else {"frame_cpu_limit_s": float(budget)}))
     t_so = time.perf_counter()
     so = static_optimization(pkg, inp["kin"], inp["id"], settings)
     so_wall = time.perf_counter() - t_so
