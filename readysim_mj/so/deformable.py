@@ -266,7 +266,8 @@ def _knee_model(pkg: Any) -> _KneeModel:
 class ContactLoad:
     """One contact pair's load: magnitude |sum of forces on the casting body| (N), medial /
     lateral sums of normal forces (N; lateral = +z of the casting body for a right limb),
-    centre of pressure in the casting body's frame (m; NaN without contact), contacts; total:
+    centre of pressure in the casting body's frame (m; NaN without contact), contacts (MuJoCo
+    contacts, or casting triangles in contact with the elastic foundation); total:
     the summed force on the casting body (N, world frame); body: the casting body's name."""
 
     magnitude: float
