@@ -177,3 +177,4 @@ def test_contact_mode_is_checked(cap):
     # "auto" falls back to MuJoCo's contact (none in this model) and says which law it used
     e = solve_secondary(bad, None, Loads(), init={"x": 0.0, "z": 0.02}, contact="auto", max_iter=1)
     assert e.contact_model == "mujoco"
+    assert "cap.obj" in e.contact_note  # the fallback says why

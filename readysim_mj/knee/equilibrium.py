@@ -190,7 +190,9 @@ class Equilibrium:
     ``npair``; with the elastic foundation: casting triangles in the candidate sets);
     probes: pair-culling (or candidate-set) probes run; cpu_s: process CPU time of the solve
     [s] (wall_s inflates on a loaded machine); contact_model: "ef" (elastic foundation of
-    the contact meshes) or "mujoco" (MuJoCo's soft contact), the law balanced.
+    the contact meshes) or "mujoco" (MuJoCo's soft contact), the law balanced; contact_note:
+    why contact="auto" balanced MuJoCo's contact although the pairs name contact meshes (e.g.
+    a mesh file that cannot be read), else "".
     """
 
     coordinate_names: tuple[str, ...]
@@ -217,6 +219,7 @@ class Equilibrium:
     probes: int = 0
     cpu_s: float = 0.0
     contact_model: str = "mujoco"
+    contact_note: str = ""
 
     def coordinate(self, name: str) -> float:
         try:
@@ -1316,6 +1319,7 @@ def solve_secondary(
         probes=_all_probes() - probes0,
         cpu_s=time.process_time() - c0,
         contact_model=ctx.contact_model,
+        contact_note=ctx.contact_note,
     )
 
 
