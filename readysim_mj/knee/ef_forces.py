@@ -36,6 +36,7 @@ import numpy as np
 
 from readysim_mj.errors import ModelError, ReadySimError
 from readysim_mj.knee import contact_ef as ef
+from readysim_mj.knee.kinematics import relative
 
 PROBE_DISTANCE = 0.004  # m: beyond max_proximity, kept in a probe's candidate set
 SIDE_LIMIT = 0.00025  # m: rays from farther outside the target's tangent plane are not cast
@@ -143,14 +144,16 @@ def try_ef_contacts(model, contact_meta: Mapping[str, Any]) -> tuple[EFContacts 
         return None, str(exc)
 
 
+def _pose(d, bid: int) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = d.xmat[bid].reshape(3, 3)
+    T[:3, 3] = d.xpos[bid]
+    return T
+
+
 def _relative(d, tb: int, cb: int) -> np.ndarray:
     """4x4 target body <- casting body at the kinematics of ``d``."""
-    ra = d.xmat[tb].reshape(3, 3)
-    rb = d.xmat[cb].reshape(3, 3)
-    T = np.eye(4)
-    T[:3, :3] = ra.T @ rb
-    T[:3, 3] = ra.T @ (d.xpos[cb] - d.xpos[tb])
-    return T
+    return relative(_pose(d, tb), _pose(d, cb))
 
 
 def _moved(p: EFPair, T: np.ndarray) -> float:

@@ -488,24 +488,10 @@ def solve_frame_deformable(dm: DeformableModel, q: np.ndarray, qdot: np.ndarray,
         while it < st.max_outer:
             it += 1
             if K is None:
-                K = np.zeros((idm.nc, ns))
-                T0 = S["tau"] + S["D"].T @ F
-                for j in range(ns):
-                    xp = qs.copy()
-                    h = _FD if xp[j] + _FD <= hi_s[j] else -_FD
-                    xp[j] += h
-                    tj, Dj = static.eval(xp)
-                    K[:, j] = (tj + extra + Dj.T @ F - T0) / h
+                K = _fd_stiffness(dm, static, qs, extra, F, S["tau"] + S["D"].T @ F)
                 cache["K"] = K
             mats = S["mats"]
-            D = S["D"]
-            # rows: -D^T F1 a + G x - K dq (+ sigma on secondary rows) = tau + D^T P
-            A = np.zeros((rows.shape[0], nx + 2 * ns))
-            A[:, :nm] = -D[:, rows].T * mats["F1"][None, :]
-            A[:, nm:nx] = mats["G"][rows]
-            A[:, nx:nx + ns] = -K[rows]
-            A[prim.shape[0]:, nx + ns:] = np.diag(1.0 / rscale)
-            b = S["tau"][rows] + D[:, rows].T @ mats["P"]
+            A, b = _qp_rows(S, K, rows, prim.shape[0], nm, nx, rscale)
             zs, qp_ok, status, s_, o_ = _qp_step(som, mats, A, b, x, qs, lo_x, hi_x, lo_s, hi_s, trust, scale)
             if zs is None:
                 reason = f"QP failed ({status})"
@@ -570,6 +556,20 @@ def _qp_step(som: Any, mats: Mapping[str, Any], A: np.ndarray, b: np.ndarray, x:
     if not np.all(np.isfinite(zs)):
         return None, bool(qp_ok), status, s_, o_
     return np.clip(zs, lo, hi), bool(qp_ok), status, s_, o_
+
+
+def _qp_rows(S: Mapping[str, Any], K: np.ndarray, rows: np.ndarray, n_prim: int, nm: int, nx: int,
+             rscale: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The QP's equality rows in z = [a, x, dq, sigma] (primary rows first, then secondary):
+    -D^T F1 a + G x - K dq (+ sigma on secondary rows) = tau + D^T P."""
+    mats, D = S["mats"], S["D"]
+    ns = K.shape[1]
+    A = np.zeros((rows.shape[0], nx + 2 * ns))
+    A[:, :nm] = -D[:, rows].T * mats["F1"][None, :]
+    A[:, nm:nx] = mats["G"][rows]
+    A[:, nx:nx + ns] = -K[rows]
+    A[n_prim:, nx + ns:] = np.diag(1.0 / rscale)
+    return A, S["tau"][rows] + D[:, rows].T @ mats["P"]
 
 
 def _fd_stiffness(dm: DeformableModel, static: _Static, qs: np.ndarray, extra: np.ndarray,
@@ -644,14 +644,8 @@ def _equilibrate_loop(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, qs:
         if best is None or key < best[0]:
             best = (key, qs, x, F, rp, rs, cost)
         mats, D = S["mats"], S["D"]
-        T0 = S["tau"] + D.T @ F
-        K = _fd_stiffness(dm, static, qs, extra, F, T0)
-        A = np.zeros((rows.shape[0], nx + 2 * ns))
-        A[:, :nm] = -D[:, rows].T * mats["F1"][None, :]
-        A[:, nm:nx] = mats["G"][rows]
-        A[:, nx:nx + ns] = -K[rows]
-        A[prim.shape[0]:, nx + ns:] = np.diag(1.0 / rscale)
-        b = S["tau"][rows] + D[:, rows].T @ mats["P"]
+        K = _fd_stiffness(dm, static, qs, extra, F, S["tau"] + D.T @ F)
+        A, b = _qp_rows(S, K, rows, prim.shape[0], nm, nx, rscale)
         zs, qp_ok, status, s_, o_ = _qp_step(som, mats, A, b, x, qs, lo_x, hi_x, dm.lower, dm.upper, trust, scale)
         if zs is None:
             reason = f"QP failed ({status})"
