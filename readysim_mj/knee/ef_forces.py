@@ -36,7 +36,7 @@ import numpy as np
 
 from readysim_mj.errors import ModelError, ReadySimError
 from readysim_mj.knee import contact_ef as ef
-from readysim_mj.knee.kinematics import relative
+from readysim_mj.knee.kinematics import relative, side_loads
 
 PROBE_DISTANCE = 0.004  # m: beyond max_proximity, kept in a probe's candidate set
 SIDE_LIMIT = 0.00025  # m: rays from farther outside the target's tangent plane are not cast
@@ -312,11 +312,10 @@ def pair_loads(ec: EFContacts, d, names: Sequence[str] | None = None) -> dict[st
             out[p.name] = {"body": p.casting_body_name, "total": np.zeros(3), "medial": 0.0,
                            "lateral": 0.0, "cop": np.full(3, np.nan), "area": 0.0, "n": 0}
             continue
-        fn = res.pressure * p.casting.areas
-        side = -1.0 if p.casting_body_name.endswith("_l") else 1.0
-        lateral = side * p.casting.centres[:, 2] > 0
+        medial, lateral, _ = side_loads(p.casting.centres, res.pressure * p.casting.areas,
+                                        p.casting_body_name)
         out[p.name] = {"body": p.casting_body_name, "total": R @ res.force,
-                       "medial": float(fn[~lateral].sum()), "lateral": float(fn[lateral].sum()),
+                       "medial": medial, "lateral": lateral,
                        "cop": np.asarray(res.cop, float), "area": float(res.area),
                        "n": int(np.count_nonzero(res.target_tri >= 0))}
     return out

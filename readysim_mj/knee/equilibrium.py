@@ -68,6 +68,7 @@ import mujoco
 import numpy as np
 
 from readysim_mj.errors import ModelError, SolverError
+from readysim_mj.knee.kinematics import side_loads
 from readysim_mj.knee.ligaments import LINEAR_SUFFIX, ligament_tendon_ids
 
 LENGTH_SCALE = 0.05  # m: torque residuals and rotation steps are scaled by this length
@@ -1000,15 +1001,12 @@ def _contacts(ctx: _Context) -> dict[str, ContactForce]:
         fv = np.array([it[0] for it in items])
         fnv = np.array([it[1] for it in items])
         pos = np.array([it[2] for it in items])
-        local = (pos - x0) @ R
-        side = 1.0 if not bname.endswith("_l") else -1.0
-        lateral = side * local[:, 2] > 0
+        medial, lateral, cop = side_loads((pos - x0) @ R, fnv, bname)
         total = fv.sum(axis=0)
-        cop = (fnv[:, None] * local).sum(axis=0) / fnv.sum()
         pieces = sorted({it[3] for it in items})
         out[name] = ContactForce(
-            name, bname, total, float(np.linalg.norm(total)), float(fnv[~lateral].sum()),
-            float(fnv[lateral].sum()), cop, float(ctx.piece_area[pieces].sum()), len(items),
+            name, bname, total, float(np.linalg.norm(total)), medial, lateral, cop,
+            float(ctx.piece_area[pieces].sum()), len(items),
         )
     return out
 

@@ -113,6 +113,18 @@ def knee_coordinates(T_femur: np.ndarray, T_tibia: np.ndarray, T_patella: np.nda
     return out
 
 
+def side_loads(local: np.ndarray, fn: np.ndarray, body: str) -> tuple[float, float, np.ndarray]:
+    """(medial, lateral, centre of pressure) of normal forces ``fn`` (n,) at points ``local``
+    (n, 3) in the frame of ``body`` (tibia, patella): lateral is +z for a right limb and -z
+    for a left one (body names ending in ``_l``); the centre of pressure is the fn-weighted
+    mean point (NaN when the forces sum to 0)."""
+    side = -1.0 if body.endswith("_l") else 1.0
+    lateral = side * local[:, 2] > 0
+    w = float(fn.sum())
+    cop = (fn[:, None] * local).sum(axis=0) / w if w > 0 else np.full(3, np.nan)
+    return float(fn[~lateral].sum()), float(fn[lateral].sum()), cop
+
+
 def body_transform(model, data, body: str) -> np.ndarray:
     """4x4 world transform of a MuJoCo body from data.xpos / data.xmat."""
     import mujoco

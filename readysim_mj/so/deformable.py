@@ -75,6 +75,7 @@ import mujoco
 import numpy as np
 
 from readysim_mj.errors import ModelError, ReadySimError, SolverError
+from readysim_mj.knee.kinematics import side_loads
 
 __all__ = [
     "DeformableModel",
@@ -314,14 +315,10 @@ def _contact_loads(km: _KneeModel) -> dict[str, ContactLoad]:
         R, x0 = d.xmat[bid].reshape(3, 3), d.xpos[bid]
         fv = np.array([it[0] for it in its])
         fnv = np.array([it[1] for it in its])
-        local = (np.array([it[2] for it in its]) - x0) @ R
         bname = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, bid) or ""
-        side = -1.0 if bname.endswith("_l") else 1.0
-        lat = side * local[:, 2] > 0
-        out[name] = ContactLoad(float(np.linalg.norm(fv.sum(axis=0))), float(fnv[~lat].sum()),
-                                float(fnv[lat].sum()),
-                                (fnv[:, None] * local).sum(axis=0) / fnv.sum(), len(its),
-                                fv.sum(axis=0), bname)
+        medial, lateral, cop = side_loads((np.array([it[2] for it in its]) - x0) @ R, fnv, bname)
+        out[name] = ContactLoad(float(np.linalg.norm(fv.sum(axis=0))), medial, lateral, cop,
+                                len(its), fv.sum(axis=0), bname)
     return out
 
 
