@@ -178,3 +178,138 @@ def test_contact_mode_is_checked(cap):
     e = solve_secondary(bad, None, Loads(), init={"x": 0.0, "z": 0.02}, contact="auto", max_iter=1)
     assert e.contact_model == "mujoco"
     assert "cap.obj" in e.contact_note  # the fallback says why
+
+
+# ------------------------------------------------------------------ fast path = full evaluation
+
+
+def _full(p, T):
+    """The pair's elastic foundation at T with no candidate set, hint or cache."""
+    from readysim_mj.knee import contact_ef as ef
+    from readysim_mj.knee.ef_forces import SIDE_LIMIT
+
+    return ef.ef_contact(p.target, p.casting, T, p.formulation, p.lumped, p.min_proximity,
+                         p.max_proximity, index=p.index, side_limit=SIDE_LIMIT)
+
+
+def _assert_same(res, full) -> None:
+    np.testing.assert_array_equal(res.target_tri, full.target_tri)
+    scale = max(float(np.max(np.abs(full.pressure))), 1e-300)
+    np.testing.assert_allclose(res.pressure, full.pressure, rtol=0, atol=1e-9 * scale)
+    np.testing.assert_allclose(res.depth, full.depth, rtol=0, atol=1e-9 * max(full.depth.max(), 1e-300))
+    fs = max(float(np.linalg.norm(full.force)), 1e-300)
+    np.testing.assert_allclose(res.force, full.force, rtol=0, atol=1e-9 * fs)
+    np.testing.assert_allclose(res.moment, full.moment, rtol=0, atol=1e-9 * fs * 0.05)
+    np.testing.assert_allclose(res.comp_force, full.comp_force, rtol=0, atol=1e-9 * fs)
+    assert res.area == pytest.approx(full.area, rel=1e-12)
+
+
+def test_fast_path_matches_the_full_evaluation_along_a_path(cap):
+    """Candidate sets, their records, hints and the ray cache change no result: at every pose
+    of a solver-like path (tiny steps, jumps beyond the probe's validity, returns to earlier
+    poses) each pair's result equals a full ef_contact evaluation."""
+    from readysim_mj.knee import ef_forces as eff
+
+    m = cap.model
+    d = mujoco.MjData(m)
+    ec = eff.ef_contacts(m, cap.meta["contact"])
+    rng = np.random.default_rng(3)
+    path = [(0.0005, -0.0006)]
+    for step in range(60):
+        x, z = path[-1]
+        if step % 9 == 8:  # a jump (the candidate set must be renewed) ...
+            x, z = x + rng.choice([-1, 1]) * 0.004, -0.0012 + 0.0008 * rng.random()
+        elif step % 13 == 12:  # ... or a return to an earlier pose (a kept probe)
+            x, z = path[rng.integers(len(path))]
+        elif step % 4 == 3:  # a line search's: tenths of a millimetre
+            x, z = x + rng.normal(0, 3e-4), z + rng.normal(0, 1e-4)
+        else:  # the Newton steps: tiny
+            x, z = x + rng.normal(0, 2e-6), z + rng.normal(0, 2e-6)
+        path.append((x, z))
+    for x, z in path:
+        d.qpos[:] = [x, z]
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        q = eff.ef_generalized(ec, m, d)
+        (p,) = ec.pairs
+        T = eff._relative(d, p.target_body, p.casting_body)
+        full = _full(p, T)
+        assert full.force.any()
+        _assert_same(p.last, full)
+        qf = np.zeros(m.nv)
+        eff._apply(m, d, p, full.force, full.moment, qf)
+        np.testing.assert_allclose(q, qf, rtol=1e-9, atol=1e-12)
+    (p,) = ec.pairs
+    assert p.cache.queried < 0.5 * len(path) * len(p.casting.faces)  # the cache served rays ...
+    assert p.probes < 30  # ... and kept probes were reused (jumps back and forth)
+
+
+def test_ray_cache_reuses_only_the_kdtree_candidates():
+    """A ray cache reuses a casting row's nearest target centre / 16 nearest only while they
+    are the KD-tree's, at drifting points (reused), jumped points and far ones."""
+    from readysim_mj.knee import contact_ef as ef
+
+    v, f = _cap(0.8, 30, 48)
+    tgt = ef.make_ef_mesh(v, f, "cap")
+    idx = ef.target_index(tgt)
+    rng = np.random.default_rng(0)
+    n = 300
+    src = ef.make_ef_mesh(*_grid(0.01, 13), "sheet")  # only its triangle count matters
+    cache = ef.ray_cache(src, idx)
+    rows = np.arange(n)
+    reused = [0, 0]
+    base = tgt.centres[rng.choice(len(tgt.centres), n)] + rng.normal(0, 3e-4, (n, 3))
+    k = ef.RAY_K
+    for step in range(16):
+        if step == 8:
+            base = base + rng.normal(0, 3e-3, (n, 3))  # a jump
+        o = base + rng.normal(0, (1e-6, 3e-5, 1e-4)[step % 3], (n, 3))
+        if step == 11:
+            o[:20] += np.array([0.0, 0.0, 0.03])  # far from the mesh
+        same1, samek = ef._reuse(o, rows, cache)
+        _, want = idx.tree.query(o, k=k)
+        np.testing.assert_array_equal(cache.near[rows[same1], 0], want[same1, 0])
+        np.testing.assert_array_equal(np.sort(cache.near[rows[samek]], axis=1),
+                                      np.sort(want[samek], axis=1))
+        reused[0] += int(same1.sum())
+        reused[1] += int(samek.sum())
+        # renew half the rows' nearest only and the other half's sets (as ef_contact does)
+        a, b = np.flatnonzero(~same1 & (rows % 2 == 0)), np.flatnonzero(~samek & (rows % 2 == 1))
+        np.testing.assert_array_equal(ef._query(o[a], rows[a], idx, cache, 2)[:, 0], want[a, 0])
+        np.testing.assert_array_equal(ef._query(o[b], rows[b], idx, cache, k + 1)[:, :k], want[b])
+    assert min(reused) > 0 and cache.queried > 0
+
+
+def test_cached_ef_contact_matches_at_random_poses():
+    """ef_contact with a ray cache, subset and hint equals the plain call at poses that jump
+    (rotations included) and drift."""
+    from readysim_mj.knee import contact_ef as ef
+
+    tgt = ef.make_ef_mesh(*_cap(0.6, 30, 48), "cap", thickness=H)
+    cst = ef.make_ef_mesh(*_grid(0.02, 40), "sheet", thickness=H)
+    idx = ef.target_index(tgt)
+    cache = ef.ray_cache(cst, idx)
+    rng = np.random.default_rng(1)
+    hint = np.full(len(cst.faces), -1, np.int64)
+    T = np.eye(4)
+    hits = 0
+    for step in range(30):
+        if step % 5 == 0:
+            ang = rng.normal(0, 0.05, 3)
+            c, s = np.cos(ang[0]), np.sin(ang[0])
+            T = np.eye(4)
+            T[:3, :3] = np.array([[1, 0, 0], [0, c, -s], [0, s, c]]) @ np.array(
+                [[np.cos(ang[1]), 0, np.sin(ang[1])], [0, 1, 0], [-np.sin(ang[1]), 0, np.cos(ang[1])]])
+            T[:3, 3] = [rng.normal(0, 2e-3), rng.normal(0, 2e-3), 0.0008 + 4e-4 * rng.random()]
+        else:  # drifts: micrometres to near a millimetre
+            T = T.copy()
+            T[:3, 3] += rng.normal(0, (3e-6, 1e-4, 6e-4)[step % 3], 3)
+        full = ef.ef_contact(tgt, cst, T, "nonlinear", index=idx, side_limit=0.00025)
+        fast = ef.ef_contact(tgt, cst, T, "nonlinear", index=idx, side_limit=0.00025,
+                             subset=np.arange(len(cst.faces)), hint=hint, cache=cache)
+        _assert_same(fast, full)
+        hint = fast.target_tri.copy()
+        hits += int(np.count_nonzero(full.target_tri >= 0))
+    assert hits > 1000
+    with pytest.raises(ModelError, match="ray cache"):
+        ef.ef_contact(tgt, cst, T, index=idx, side_limit=0.00025, cache=ef.ray_cache(tgt, idx))

@@ -32,6 +32,12 @@ stays finite for overlaps deeper than the layer (JAM leaves that case undefined)
 
 Ray casting is exact Moller-Trumbore against the ``k`` target triangles nearest to the
 ray's current hit estimate (refined by ray-plane steps), vectorised over all rays.
+A repeated caller (the knee solver) passes a :class:`RayCache` with ``side_limit``: the
+candidates (the 16 target centres nearest each ray's origin, and the nearest for the side
+test) are then reused from the last call while the origin has moved less than half the
+distance gap to the next centre (so they are the same), and a ray that misses them and
+whose ray-plane step leaves its estimate at the origin is known to miss (``raycast`` would
+test the same candidates again): the same result with few KD-tree queries.
 """
 
 from __future__ import annotations
@@ -169,20 +175,7 @@ def raycast(
             break
         _, idx = index.tree.query(q[pending], k=k)
         idx = idx.reshape(len(pending), k)
-        p0, e1, e2 = index.p0[idx], index.e1[idx], index.e2[idx]
-        dd = dvec[pending][:, None, :]
-        h = np.cross(dd, e2)
-        a = np.einsum("ijk,ijk->ij", e1, h)
-        ok = np.abs(a) > 1e-14
-        inv = np.where(ok, 1.0 / np.where(ok, a, 1.0), 0.0)
-        s = o[pending][:, None, :] - p0
-        u = inv * np.einsum("ijk,ijk->ij", s, h)
-        qq = np.cross(s, e1)
-        w = inv * np.einsum("ijk,ijk->ij", dd, qq)
-        t = inv * np.einsum("ijk,ijk->ij", e2, qq)
-        tol = 1e-9
-        hit = ok & (u >= -tol) & (w >= -tol) & (u + w <= 1 + tol) & (t > t_min) & (t < t_max)
-        tt = np.where(hit, t, np.inf)
+        tt = _mt_block(o[pending], dvec[pending], idx, index, t_min, t_max)
         j = np.argmin(tt, axis=1)
         r = np.arange(len(pending))
         found = np.isfinite(tt[r, j])
@@ -191,16 +184,54 @@ def raycast(
         best_i[sel] = idx[r, j][found]
         # the rest: move the estimate to the ray's hit on the nearest candidate's plane
         rest = ~found
-        i0 = idx[rest, 0]
-        nn = index.normals[i0]
-        den = np.einsum("ij,ij->i", nn, dvec[pending[rest]])
-        num = np.einsum("ij,ij->i", nn, index.centres[i0] - o[pending[rest]])
-        big = np.abs(den) > 1e-9
-        tp = np.where(big, num / np.where(big, den, 1.0), 0.0)
-        tp = np.clip(tp, max(t_min, -1.0), min(t_max, 1.0))
-        q[pending[rest]] = o[pending[rest]] + tp[:, None] * dvec[pending[rest]]
-        pending = pending[rest]
+        pr = pending[rest]
+        tp = _plane_step(o[pr], dvec[pr], idx[rest, 0], index, t_min, t_max)
+        q[pr] = o[pr] + tp[:, None] * dvec[pr]
+        pending = pr
     return best_t, best_i
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """np.cross over the last axis (length 3), the same arithmetic without its overhead."""
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    np.subtract(a1 * b2, a2 * b1, out=out[..., 0])
+    np.subtract(a2 * b0, a0 * b2, out=out[..., 1])
+    np.subtract(a0 * b1, a1 * b0, out=out[..., 2])
+    return out
+
+
+def _mt_block(o: np.ndarray, dvec: np.ndarray, idx: np.ndarray, index: TriangleIndex,
+              t_min: float, t_max: float) -> np.ndarray:
+    """Moller-Trumbore distance of ray i (o[i], dvec[i]) to each triangle idx[i, :]: (n, k),
+    +inf where the ray misses the triangle or the distance is outside (t_min, t_max)."""
+    p0, e1, e2 = index.p0[idx], index.e1[idx], index.e2[idx]
+    dd = dvec[:, None, :]
+    h = _cross(dd, e2)
+    a = np.einsum("ijk,ijk->ij", e1, h)
+    ok = np.abs(a) > 1e-14
+    inv = np.where(ok, 1.0 / np.where(ok, a, 1.0), 0.0)
+    s = o[:, None, :] - p0
+    u = inv * np.einsum("ijk,ijk->ij", s, h)
+    qq = _cross(s, e1)
+    w = inv * np.einsum("ijk,ijk->ij", dd, qq)
+    t = inv * np.einsum("ijk,ijk->ij", e2, qq)
+    tol = 1e-9
+    hit = ok & (u >= -tol) & (w >= -tol) & (u + w <= 1 + tol) & (t > t_min) & (t < t_max)
+    return np.where(hit, t, np.inf)
+
+
+def _plane_step(o: np.ndarray, dvec: np.ndarray, i0: np.ndarray, index: TriangleIndex,
+                t_min: float, t_max: float) -> np.ndarray:
+    """Distance along each ray to the plane of triangle i0[i] (0 where nearly parallel),
+    clipped to [max(t_min, -1), min(t_max, 1)]: :func:`raycast`'s next hit estimate."""
+    nn = index.normals[i0]
+    den = np.einsum("ij,ij->i", nn, dvec)
+    num = np.einsum("ij,ij->i", nn, index.centres[i0] - o)
+    big = np.abs(den) > 1e-9
+    tp = np.where(big, num / np.where(big, den, 1.0), 0.0)
+    return np.clip(tp, max(t_min, -1.0), min(t_max, 1.0))
 
 
 def variable_thickness(
@@ -352,6 +383,9 @@ def two_layer_pressure(
 ) -> np.ndarray:
     """Pressure of two elastic layers in series at total overlap ``depth`` (see module doc)."""
     d = np.maximum(np.asarray(depth, float), 0.0)
+    kc0, kt0 = np.asarray(k_c, float), np.asarray(k_t, float)
+    # equal moduli (the usual case, two scalars: checked without broadcasting them)
+    same = bool(np.isclose(kc0, kt0)) if kc0.ndim == 0 and kt0.ndim == 0 else None
     h_c, h_t = np.broadcast_to(h_c, d.shape), np.broadcast_to(h_t, d.shape)
     k_c, k_t = np.broadcast_to(k_c, d.shape), np.broadcast_to(k_t, d.shape)
     if lumped:
@@ -360,7 +394,7 @@ def two_layer_pressure(
     if formulation == "linear":
         sc, st = k_c / h_c, k_t / h_t
         return d * sc * st / (sc + st)
-    if np.allclose(k_c, k_t):
+    if same if same is not None else np.allclose(k_c, k_t):
         return pressure_law(d, h_c + h_t, k_c, formulation)
     lo, hi = np.zeros_like(d), d.copy()
     for _ in range(60):  # p_c(d_c) increases, p_t(d - d_c) decreases in d_c
@@ -381,6 +415,120 @@ def _transform(T: Any) -> tuple[np.ndarray, np.ndarray]:
     return T[:3, :3], T[:3, 3]
 
 
+RAY_K = 16  # raycast's candidates per step (its default k)
+
+
+@dataclass
+class RayCache:
+    """What repeated :func:`ef_contact` calls at nearby poses keep per casting triangle to
+    reuse its ray's RAY_K nearest target centres (the first ray-cast candidates; the
+    nearest gives the side test) instead of querying the KD-tree again. Mutable:
+    ``ef_contact`` updates it.
+
+    near: (m, RAY_K) the RAY_K nearest target centres at ``at`` (m, 3; target frame, m),
+    nearest first (only the first where gapk is -inf); gap1 / gapk: (m,) half the distance
+    gap between the 1st and 2nd nearest and between the RAY_K-th and the next (m; -inf: not
+    known; +inf: no next). A centre that stays within gap1 of ``at`` has the same nearest
+    target centre (every other one stays farther), within gap1 and gapk the same set.
+    queried: rows that needed a KD-tree query so far (diagnostics)."""
+
+    near: np.ndarray
+    at: np.ndarray
+    gap1: np.ndarray
+    gapk: np.ndarray
+    queried: int = 0
+
+
+def ray_cache(casting: EFMesh, index: TriangleIndex) -> RayCache:
+    """An empty :class:`RayCache` for ``casting`` cast on the target of ``index``."""
+    kk = int(min(RAY_K, len(index.centres)))
+    m = len(casting.faces)
+    return RayCache(np.zeros((m, kk), np.int64), np.zeros((m, 3)), np.full(m, -np.inf),
+                    np.full(m, -np.inf))
+
+
+def _query(o: np.ndarray, rows: np.ndarray, index: TriangleIndex, cache: RayCache,
+           kq: int) -> np.ndarray:
+    """The kq nearest target centres of o[i] by the KD-tree, nearest first (n, kq), kept in
+    the cache as casting row rows[i]'s with the gaps they give (kq <= RAY_K: the nearest
+    and the gap to the 2nd only; kq > RAY_K: the RAY_K nearest and both gaps)."""
+    nt = len(index.centres)
+    k = int(min(RAY_K, nt))
+    kq = int(min(kq, nt))
+    n = len(rows)
+    if n == 0:
+        return np.zeros((0, kq), np.int64)
+    dist, ii = index.tree.query(o, k=kq)
+    ii = np.asarray(ii, np.int64).reshape(n, kq)
+    dist = np.asarray(dist, float).reshape(n, kq)
+    cache.queried += n
+    cache.at[rows] = o
+    cache.gap1[rows] = 0.5 * (dist[:, 1] - dist[:, 0]) if kq > 1 else np.inf
+    if kq >= k:
+        cache.near[rows] = ii[:, :k]
+        cache.gapk[rows] = 0.5 * (dist[:, k] - dist[:, k - 1]) if kq > k else np.inf
+    else:
+        cache.near[rows, 0] = ii[:, 0]
+        cache.gapk[rows] = -np.inf
+    return ii
+
+
+def _reuse(o: np.ndarray, rows: np.ndarray, cache: RayCache) -> tuple[np.ndarray, np.ndarray]:
+    """(nearest known, set known): whether casting rows ``rows`` at o still have the last
+    set's nearest target centre, and its whole set (they moved less than gap1 / gapk)."""
+    eps = np.linalg.norm(o - cache.at[rows], axis=1)
+    same1 = eps < cache.gap1[rows]
+    return same1, same1 & (eps < cache.gapk[rows])
+
+
+def _search_cached(c_t: np.ndarray, n_t: np.ndarray, rows: np.ndarray, index: TriangleIndex,
+                   cache: RayCache, reach: float, limit: float, t_lo: float, t_hi: float,
+                   depth: np.ndarray, tri: np.ndarray) -> None:
+    """ef_contact's search (nearest-centre reach and side tests, then :func:`raycast`) for
+    casting rows ``rows``, with the candidates from ``cache``: the same tests on the same
+    candidates, so the same result. The first raycast step is done here; a ray that misses
+    and whose plane step leaves its estimate at the origin would repeat that step, so it
+    misses; the others (estimate moved on) go through :func:`raycast` itself."""
+    if len(rows) == 0:
+        return
+    k = int(min(RAY_K, len(index.centres)))
+    o = c_t[rows]
+    dv = -n_t[rows]
+    same1, samek = _reuse(o, rows, cache)
+    # rows that moved on: their nearest (and the gap to the next) from the KD-tree, with
+    # the whole set for those that had one (they were cast last time: likely again)
+    whole = ~same1 & (cache.gapk[rows] > -np.inf)
+    for sel, kq in ((np.flatnonzero(whole), k + 1), (np.flatnonzero(~same1 & ~whole), 2)):
+        _query(o[sel], rows[sel], index, cache, kq)
+    samek = samek | whole
+    j0 = cache.near[rows, 0]
+    dd = o - index.centres[j0]
+    within = np.einsum("ij,ij->i", dd, dd) < reach * reach
+    side = np.einsum("ij,ij->i", dd, index.normals[j0])
+    cast = np.flatnonzero(within & (side < limit))
+    if len(cast) == 0:
+        return
+    need = cast[~samek[cast]]  # cast rays whose candidates are not known: query them
+    _query(o[need], rows[need], index, cache, k + 1)
+    cc = cache.near[rows[cast]]
+    tt = _mt_block(o[cast], dv[cast], cc, index, t_lo, t_hi)
+    j = np.argmin(tt, axis=1)
+    r = np.arange(len(cast))
+    tbest = tt[r, j]
+    found = np.isfinite(tbest)
+    depth[rows[cast[found]]] = tbest[found]
+    tri[rows[cast[found]]] = cc[r, j][found]
+    rest = np.flatnonzero(~found)
+    if len(rest):
+        tp = _plane_step(o[cast[rest]], dv[cast[rest]], cc[rest, 0], index, t_lo, t_hi)
+        moved = cast[rest[tp != 0.0]]
+        if len(moved):
+            dist, idx = raycast(o[moved], dv[moved], index, t_lo, t_hi)
+            hit = np.isfinite(dist)
+            depth[rows[moved[hit]]] = dist[hit]
+            tri[rows[moved[hit]]] = idx[hit]
+
+
 def ef_contact(
     target: EFMesh,
     casting: EFMesh,
@@ -393,6 +541,7 @@ def ef_contact(
     subset: np.ndarray | None = None,
     hint: np.ndarray | None = None,
     side_limit: float | None = None,
+    cache: RayCache | None = None,
 ) -> EFResult:
     """Elastic-foundation contact of ``casting`` on ``target`` with the casting frame at
     ``T_target_casting`` (4x4, target <- casting). Result in the casting frame.
@@ -407,46 +556,77 @@ def ef_contact(
     plane of the nearest of every COARSE-th target centre with a 1 mm allowance (cheap,
     for one-off evaluations); a value: the nearest centre of all (a repeated caller such
     as the quasi-static solver passes 0.25 mm: far above the ~0.03 mm by which a tangent
-    plane 1 mm off departs from a 20 mm condyle)."""
+    plane 1 mm off departs from a 20 mm condyle).
+    cache: a :func:`ray_cache` of this pair kept between calls (with ``side_limit`` set):
+    the nearest centres come from it where it certifies them (same result, no KD-tree
+    query); ignored without ``side_limit``."""
     if formulation not in FORMULATIONS:
         raise ModelError(f"elastic foundation formulation {formulation!r}, expected one of {FORMULATIONS}")
     if not max_proximity > min_proximity:
         raise ModelError(f"need max_proximity > min_proximity, found {max_proximity}, {min_proximity}")
     r, t = _transform(T_target_casting)
     m = len(casting.faces)
-    c_t = casting.centres @ r.T + t
-    n_t = casting.normals @ r.T
     index = index if index is not None else target_index(target)
     # candidates: a (coarsely sampled) target centre lies within reach and the casting
     # centre is not clearly outside the target's local tangent plane; others cannot hit
     reach = min(max_proximity, 0.008) + 0.002
-    rows = np.arange(m) if subset is None else np.asarray(subset, np.int64)
+    t_lo = max(min_proximity, 0.0)
+    if subset is None:
+        rows = np.arange(m)
+        c_t = casting.centres @ r.T + t
+        n_t = casting.normals @ r.T
+    else:
+        rows = np.asarray(subset, np.int64)
+        # only the subset's rows are transformed (the others stay zero and are not used)
+        c_t = np.zeros((m, 3))
+        n_t = np.zeros((m, 3))
+        c_t[rows] = casting.centres[rows] @ r.T + t
+        n_t[rows] = casting.normals[rows] @ r.T
     depth = np.zeros(m)
     tri = np.full(m, -1, np.int64)
     if hint is not None and len(rows):
         hs = np.asarray(hint, np.int64)[rows]
-        tried = rows[hs >= 0]
+        has = hs >= 0
+        tried = rows[has]
         if len(tried):
-            t_h = _ray_triangle(c_t[tried], -n_t[tried], index, hs[hs >= 0])
-            ok = (t_h > max(min_proximity, 0.0)) & (t_h < max_proximity)
+            t_h = _ray_triangle(c_t[tried], -n_t[tried], index, hs[has])
+            ok = (t_h > t_lo) & (t_h < max_proximity)
             depth[tried[ok]] = t_h[ok]
-            tri[tried[ok]] = hs[hs >= 0][ok]
-            rows = np.setdiff1d(rows, tried[ok], assume_unique=True)
-    tree, stride, limit = (index.coarse, COARSE, 0.001) if side_limit is None else \
-        (index.tree, 1, float(side_limit))
-    dist0, j0 = tree.query(c_t[rows], k=1, distance_upper_bound=reach)
-    near = rows[np.isfinite(dist0)]
-    jt = j0[np.isfinite(dist0)] * stride
-    side = np.einsum("ij,ij->i", c_t[near] - index.centres[jt], index.normals[jt])
-    near = near[side < limit]
-    if len(near):
-        dist, idx = raycast(c_t[near], -n_t[near], index, max(min_proximity, 0.0), max_proximity)
-        hit = np.isfinite(dist)
-        depth[near[hit]] = dist[hit]
-        tri[near[hit]] = idx[hit]
-    on = tri >= 0
+            tri[tried[ok]] = hs[has][ok]
+            keep = np.ones(len(rows), bool)
+            keep[np.flatnonzero(has)[ok]] = False
+            rows = rows[keep]
+    if cache is not None and side_limit is not None:
+        if cache.near.shape != (m, min(RAY_K, len(index.centres))):
+            raise ModelError(f"ray cache of shape {cache.near.shape} for a casting mesh of {m} "
+                             f"triangles and a target of {len(index.centres)}: make it with "
+                             "ray_cache(casting, target_index(target))")
+        _search_cached(c_t, n_t, rows, index, cache, reach, float(side_limit), t_lo,
+                       max_proximity, depth, tri)
+    else:
+        tree, stride, limit = (index.coarse, COARSE, 0.001) if side_limit is None else \
+            (index.tree, 1, float(side_limit))
+        dist0, j0 = tree.query(c_t[rows], k=1, distance_upper_bound=reach)
+        near = rows[np.isfinite(dist0)]
+        jt = j0[np.isfinite(dist0)] * stride
+        side = np.einsum("ij,ij->i", c_t[near] - index.centres[jt], index.normals[jt])
+        near = near[side < limit]
+        if len(near):
+            dist, idx = raycast(c_t[near], -n_t[near], index, t_lo, max_proximity)
+            hit = np.isfinite(dist)
+            depth[near[hit]] = dist[hit]
+            tri[near[hit]] = idx[hit]
+    return _result(target, casting, depth, tri, formulation, lumped)
+
+
+def _result(target: EFMesh, casting: EFMesh, depth: np.ndarray, tri: np.ndarray,
+            formulation: str, lumped: bool) -> EFResult:
+    """Pressures, forces and their sums from the per-triangle depths and hit triangles
+    (sums over the triangles in contact only)."""
+    m = len(casting.faces)
+    on = np.flatnonzero(tri >= 0)
     p = np.zeros(m)
-    if on.any():
+    if len(on):
         k_c = layer_modulus(casting.elastic_modulus, casting.poissons_ratio)
         k_t = layer_modulus(target.elastic_modulus, target.poissons_ratio)
         p[on] = two_layer_pressure(
@@ -454,36 +634,42 @@ def ef_contact(
             0.5 * (casting.elastic_modulus + target.elastic_modulus),
             0.5 * (casting.poissons_ratio + target.poissons_ratio),
         )
-    fa = p * casting.areas
-    tri_force = -casting.normals * fa[:, None]
-    force = tri_force.sum(axis=0)
-    moment = np.cross(casting.centres, tri_force).sum(axis=0)
+    fa_on = p[on] * casting.areas[on]
+    f_on = -casting.normals[on] * fa_on[:, None]
+    tri_force = np.zeros((m, 3))
+    tri_force[on] = f_on
+    c_on = casting.centres[on]
+    force = f_on.sum(axis=0)
+    moment = np.cross(c_on, f_on).sum(axis=0)
     area = float(casting.areas[on].sum())
-    cop = (casting.centres * fa[:, None]).sum(axis=0) / fa.sum() if fa.sum() > 0 else np.full(3, np.nan)
+    w = fa_on.sum()
+    cop = (c_on * fa_on[:, None]).sum(axis=0) / w if w > 0 else np.full(3, np.nan)
     ncomp = int(casting.component.max()) + 1
+    comp = casting.component[on]
     comp_force = np.zeros((ncomp, 3))
     comp_cop = np.full((ncomp, 3), np.nan)
-    comp_area = np.zeros(ncomp)
-    for k in range(ncomp):
-        sel = casting.component == k
-        comp_force[k] = tri_force[sel].sum(axis=0)
-        comp_area[k] = casting.areas[sel & on].sum()
-        w = fa[sel].sum()
-        if w > 0:
-            comp_cop[k] = (casting.centres[sel] * fa[sel, None]).sum(axis=0) / w
+    comp_area = np.bincount(comp, weights=casting.areas[on], minlength=ncomp).astype(float)
+    wk = np.bincount(comp, weights=fa_on, minlength=ncomp)
+    for a in range(3):
+        comp_force[:, a] = np.bincount(comp, weights=f_on[:, a], minlength=ncomp)
+    pos = wk > 0
+    if pos.any():
+        mom = np.stack([np.bincount(comp, weights=c_on[:, a] * fa_on, minlength=ncomp)
+                        for a in range(3)], axis=1)
+        comp_cop[pos] = mom[pos] / wk[pos, None]
     return EFResult(depth, p, tri, tri_force, force, moment, area, cop, comp_force, comp_cop, comp_area)
 
 
 def _ray_triangle(o: np.ndarray, dvec: np.ndarray, index: TriangleIndex, tri: np.ndarray) -> np.ndarray:
     """Moller-Trumbore distance of ray i to triangle tri[i] (NaN where it misses)."""
     p0, e1, e2 = index.p0[tri], index.e1[tri], index.e2[tri]
-    h = np.cross(dvec, e2)
+    h = _cross(dvec, e2)
     a = np.einsum("ij,ij->i", e1, h)
     ok = np.abs(a) > 1e-14
     inv = np.where(ok, 1.0 / np.where(ok, a, 1.0), 0.0)
     s = o - p0
     u = inv * np.einsum("ij,ij->i", s, h)
-    q = np.cross(s, e1)
+    q = _cross(s, e1)
     w = inv * np.einsum("ij,ij->i", dvec, q)
     t = inv * np.einsum("ij,ij->i", e2, q)
     tol = 1e-9

@@ -15,10 +15,17 @@ every contact pair names two contact meshes whose files can be read); MuJoCo's c
 soft contact remains the model's contact for forward simulation and viewing.
 
 Per pair, the casting mesh's triangles that can touch are kept from a probe (every
-triangle whose centre is within ``max_proximity`` + ``PROBE_DISTANCE`` of the target); the
-probe is renewed after the casting body has moved ``PROBE_DISTANCE / 2`` relative to the
-target (translation plus rotation times the mesh's reach). Each ray first tests the target
-triangle it hit last time (a single Moller-Trumbore test) and searches only when that misses.
+triangle whose centre is within ``max_proximity`` + ``PROBE_DISTANCE`` of the target); a
+probe serves while no casting centre has moved more than ``PROBE_DISTANCE / 2`` relative to
+the target since it was made (the largest displacement, exactly: at a vertex of the
+centres' convex hull). The PROBE_RECORDS latest probes are kept, so a solver's line search
+that returns to a region it left finds its probe again. Each ray first tests the target
+triangle it hit last time (a single Moller-Trumbore test) and searches only when that
+misses; the search reuses the ray's nearest target centres from the pair's
+:class:`~readysim_mj.knee.contact_ef.RayCache` while they are certain to be unchanged (the
+ray moved less than half the gap to the next centre), so that at a solver's small steps
+no KD-tree query is made. None of this changes a result: each evaluation equals a full
+``ef_contact`` of the pair (no candidate set, hint or cache; ``side_limit=SIDE_LIMIT``).
 
 The contact stiffness for the Newton step is formed with the hit planes frozen: each
 contacting triangle's depth along its ray to the plane of its hit triangle, a closed form
@@ -41,6 +48,7 @@ from readysim_mj.knee.kinematics import relative, side_loads
 PROBE_DISTANCE = 0.004  # m: beyond max_proximity, kept in a probe's candidate set
 SIDE_LIMIT = 0.00025  # m: rays from farther outside the target's tangent plane are not cast
 BAND_SLACK = 0.0005  # m: allowance of the probe-time planes (see _band)
+PROBE_RECORDS = 4  # probes kept: a solver's line search returns to poses it probed before
 _STIFF_STEP = 1e-7  # coordinate units (m, rad): frozen-plane finite differences
 
 __all__ = ["EFPair", "EFContacts", "ef_contacts", "ef_generalized", "ef_stiffness", "PROBE_DISTANCE"]
@@ -68,6 +76,10 @@ class EFPair:
     near_pose: np.ndarray | None = None
     last: ef.EFResult | None = None
     probes: int = 0
+    cache: ef.RayCache | None = None  # nearest target centres per casting triangle
+    records: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = field(default_factory=list)
+    # the PROBE_RECORDS latest probes (near, near_tri, pose), most recently used first
+    extreme: np.ndarray | None = None  # casting centres on their convex hull (all: no hull)
 
 
 @dataclass
@@ -132,6 +144,7 @@ def ef_contacts(model, contact_meta: Mapping[str, Any]) -> EFContacts | None:
             max_proximity=float(p.get("max_proximity") or 0.01),
             reach=float(np.max(np.linalg.norm(cst.centres, axis=1))) if len(cst.centres) else 0.0,
             hint=np.full(len(cst.faces), -1, np.int64),
+            cache=ef.ray_cache(cst, tidx),
         ))
     return EFContacts(out)
 
@@ -156,12 +169,43 @@ def _relative(d, tb: int, cb: int) -> np.ndarray:
     return relative(_pose(d, tb), _pose(d, cb))
 
 
-def _moved(p: EFPair, T: np.ndarray) -> float:
-    if p.near_pose is None:
+def _extreme(c: np.ndarray) -> np.ndarray:
+    """The points of c on their convex hull (all of them where it is flat or degenerate)."""
+    if len(c) < 5:
+        return c.copy()
+    from scipy.spatial import ConvexHull, QhullError
+
+    try:
+        return c[ConvexHull(c).vertices].copy()
+    except (QhullError, ValueError):
+        return c.copy()
+
+
+def _motion(p: EFPair, pose: np.ndarray | None, T: np.ndarray) -> float:
+    """How far the casting centre that moved most moved from ``pose`` to ``T`` (m; inf
+    without a pose): max |(R_T - R_pose) c + t_T - t_pose| over the centres c, a convex
+    function of c, so its maximum is at a vertex of their convex hull."""
+    if pose is None:
         return np.inf
-    dR = p.near_pose[:3, :3].T @ T[:3, :3]
-    ang = float(np.arccos(np.clip((np.trace(dR) - 1.0) / 2.0, -1.0, 1.0)))
-    return float(np.linalg.norm(T[:3, 3] - p.near_pose[:3, 3])) + ang * p.reach
+    if p.extreme is None:
+        p.extreme = _extreme(p.casting.centres)
+    disp = p.extreme @ (T[:3, :3] - pose[:3, :3]).T + (T[:3, 3] - pose[:3, 3])
+    return float(np.sqrt(np.max(np.einsum("ij,ij->i", disp, disp)))) if len(disp) else 0.0
+
+
+def _moved(p: EFPair, T: np.ndarray) -> float:
+    return _motion(p, p.near_pose, T)
+
+
+def _use_probe(p: EFPair, T: np.ndarray) -> None:
+    """Make current a kept probe within its validity (PROBE_DISTANCE / 2) of T, else probe."""
+    for i, (near, near_tri, pose) in enumerate(p.records):
+        if _motion(p, pose, T) <= 0.5 * PROBE_DISTANCE:
+            if i:
+                p.records.insert(0, p.records.pop(i))
+            p.near, p.near_tri, p.near_pose = near, near_tri, pose
+            return
+    _probe(p, T)
 
 
 def _probe(p: EFPair, T: np.ndarray) -> None:
@@ -180,6 +224,8 @@ def _probe(p: EFPair, T: np.ndarray) -> None:
     p.near_tri = j[near][keep]
     p.near_pose = T.copy()
     p.probes += 1
+    p.records.insert(0, (p.near, p.near_tri, p.near_pose))
+    del p.records[PROBE_RECORDS:]
 
 
 def _band(p: EFPair, T: np.ndarray) -> np.ndarray:
@@ -197,10 +243,12 @@ def _band(p: EFPair, T: np.ndarray) -> np.ndarray:
 def _pair_result(p: EFPair, d) -> ef.EFResult:
     T = _relative(d, p.target_body, p.casting_body)
     if _moved(p, T) > 0.5 * PROBE_DISTANCE:
-        _probe(p, T)
+        _use_probe(p, T)
+    if p.cache is None:
+        p.cache = ef.ray_cache(p.casting, p.index)
     res = ef.ef_contact(p.target, p.casting, T, p.formulation, p.lumped, p.min_proximity,
                         p.max_proximity, index=p.index, subset=_band(p, T), hint=p.hint,
-                        side_limit=SIDE_LIMIT)
+                        side_limit=SIDE_LIMIT, cache=p.cache)
     p.hint = res.target_tri.copy()
     p.last = res
     return res
@@ -265,7 +313,7 @@ def _frozen_force(p: EFPair, fz: _Frozen, T: np.ndarray) -> tuple[np.ndarray, np
                                0.5 * (p.casting.elastic_modulus + p.target.elastic_modulus),
                                0.5 * (p.casting.poissons_ratio + p.target.poissons_ratio))
     f = -fz.n * (pr * fz.area)[:, None]
-    return f.sum(axis=0), np.cross(fz.c, f).sum(axis=0)
+    return f.sum(axis=0), ef._cross(fz.c, f).sum(axis=0)
 
 
 def ef_stiffness(ec: EFContacts, m, d, set_state, x: np.ndarray, jmap_s: np.ndarray) -> np.ndarray:
