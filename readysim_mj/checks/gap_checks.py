@@ -10,8 +10,8 @@ import numpy as np
 
 from readysim_mj.checks.registry import CheckContext, CheckResult, register
 
-# (label, effect specs): every family available today withheld at least once, two with two
-# effects, one null twin, magnitudes from small to large.
+# (label, effect specs): every family of the effect library withheld at least once (checked by
+# the gap-twins check), two with two effects, one null twin, magnitudes from small to large.
 TWIN_SUITE: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("null", ()),
     ("sta", ("soft_tissue_artefact=0.02",)),
@@ -24,6 +24,7 @@ TWIN_SUITE: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("vasti", ("multi_fibre_vasti=1.2",)),
     ("ligaments", ("ligament_stiffness=1.0",)),
     ("cartilage", ("cartilage_stiffness=-0.6",)),
+    ("knee_deformable", ("knee_deformability=0.5",)),
     ("cop+strength", ("cop_offset=0.03", "muscle_strength=0.4")),
     ("mass+sta", ("segment_mass_inertia=0.3", "soft_tissue_artefact=0.02")),
 )
@@ -43,7 +44,12 @@ def run_twin_suite(suite: Sequence[tuple[str, Sequence[str]]], seed: int = 7,
         twin = make_twin(pkg, parse_effect_spec(list(specs)), seed=seed + k)
         diag = diagnose(twin.inputs, twin.measurement, twin.train, twin.test, effect_names,
                         workers=workers)
-        rows.append({"twin": label, **score_twin(twin, diag)})
+        row = {"twin": label, **score_twin(twin, diag)}
+        ks = twin.meta.get("knee_settle")
+        if ks:
+            row["truth_knee"] = (f"settled {ks['frames_settled']} frames ({ks['frames_converged']} to "
+                                 f"tolerance), contact {ks['contact_model']}")
+        rows.append(row)
     withheld = [r for r in rows if r["withheld"] != "none"]
     single = [r for r in withheld if "+" not in r["withheld"]]
     nulls = [r for r in rows if r["withheld"] == "none"]
@@ -65,17 +71,24 @@ def check_gap_twins(ctx: CheckContext) -> CheckResult:
     suite = QUICK_SUITE if ctx.quick else TWIN_SUITE
     metrics, rows = run_twin_suite(suite, int(ctx.options.get("seed", 7)),
                                    workers=int(ctx.options.get("workers", 1)))
-    from readysim_mj.gap.effects import EFFECTS
+    from readysim_mj.gap.effects import families, get_effect
 
-    missing = [e.name for e in EFFECTS.values() if e.requires]
+    withheld = {e.split("=")[0].split(".")[0] for _, specs in suite for e in specs}
+    fams = {get_effect(e).family for e in withheld}
+    missing = [f for f in families() if f not in fams]
+    metrics["families_not_withheld"] = len(missing)
     keys = list(dict.fromkeys(k for r in rows for k in r))
     return CheckResult(
         metrics=metrics,
         thresholds={"top1_accuracy": (">=", 0.8), "localization_accuracy": (">=", 0.8),
                     "median_heldout_shrink": (">=", 0.6), "null_false_positive": ("==", 0),
                     "param_recovery_median_rel_err": ("<=", 0.25),
-                    **({} if ctx.quick else {"twins": (">=", 10)})},
-        notes=[f"effects not in the suite (need the knee stage): {', '.join(missing)}"] if missing else [],
+                    **({} if ctx.quick else {"twins": (">=", 10), "families_not_withheld": ("==", 0)})},
+        notes=([f"effect families not withheld in this suite: {', '.join(missing)}"] if missing else [])
+        + ["knee_deformable twin: truth settles the secondary knee DOFs per frame by ligaments and "
+           "contact (knee.equilibrium.solve_secondary, contact='auto': MuJoCo contact of the built-in "
+           "model's primitive geoms, no contact meshes); the baseline prescribes them by splines of "
+           "flexion"] * (not ctx.quick),
         tables={"twins": [{k: (round(r[k], 4) if isinstance(r.get(k), float) else r.get(k)) for k in keys}
                           for r in rows]},
     )

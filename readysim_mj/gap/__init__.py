@@ -3,6 +3,7 @@ saved twins, table-level runs and the real cases (:mod:`readysim_mj.gap.real`)."
 
 from readysim_mj.gap.attribution import Diagnosis, Fit, Screen, diagnose, fit_effects, screen
 from readysim_mj.gap.channels import ChannelSet, Measurement, pair
+from readysim_mj.gap.deform import KneeSettle, settle_frames
 from readysim_mj.gap.effects import (
     EFFECTS,
     Effect,
@@ -24,5 +25,5 @@ __all__ = [
     "effect_names", "excess_by_channel", "fit_effects", "gap_map", "get_effect", "make_inputs",
     "make_twin", "overall_gap", "pair", "parse_effect_spec", "rank_cells", "register_effect",
     "run_pipeline", "screen", "summary_sentences", "write_report", "load_measurement", "load_twin",
-    "save_measurement", "save_twin", "TableInputs", "table_runner",
+    "save_measurement", "save_twin", "TableInputs", "table_runner", "KneeSettle", "settle_frames",
 ]

@@ -7,14 +7,13 @@ params) -> inputs`` (a modified copy; the MjModel is copied before it is edited)
 ``magnitude(m)`` maps a twin's scalar ``NAME=MAGNITUDE`` to a parameter vector (its documented
 direction); ``NAME.param=value`` sets parameters one by one. Effects that need a stage the
 project does not have yet name it in ``requires`` and report ``available(inputs)`` False.
-Other modules add effects with :func:`register_effect` (the knee equilibrium and the
-elastic-foundation contact will register knee deformability and contact effects this way).
+Other modules add effects with :func:`register_effect`. Knee deformability settles the
+secondary knee coordinates per frame (:mod:`readysim_mj.gap.deform`).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import importlib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -350,29 +349,29 @@ register_effect(Effect(
     lambda m: np.array([m]), available=_has_knee))
 
 
-def _knee_stage() -> Callable | None:
-    try:
-        mod = importlib.import_module("readysim_mj.knee.equilibrium")
-    except ImportError:
-        return None
-    return getattr(mod, "settle_frames", None)
-
-
 def _deform(inp: RunInputs, p: np.ndarray) -> RunInputs:
     p = _check(p, 1, "knee_deformability")
-    if _knee_stage() is None:
-        raise ModelError("knee_deformability needs readysim_mj.knee.equilibrium.settle_frames "
-                         "(the knee stage), absent in this build")
+    from readysim_mj.gap.deform import can_settle
+
+    if not can_settle(inp):
+        raise ModelError("knee_deformability needs secondary knee coordinates, ligaments and "
+                         "contact pairs in the model")
     return inp.replace(extra={**inp.extra, "knee_deformable_share": float(p[0])})
+
+
+def _can_deform(inp: RunInputs) -> bool:
+    from readysim_mj.gap.deform import can_settle
+
+    return can_settle(inp)
 
 
 register_effect(Effect(
     "knee_deformability", "knee_deformability",
     "Secondary knee DOFs settled per frame by ligaments and contact under that frame's muscle "
-    "and external loads, instead of prescribed by splines of flexion (share in [0, 1]).",
+    "and external loads (readysim_mj.knee.equilibrium.solve_secondary), instead of prescribed "
+    "by splines of flexion: prescribed + share * (settled - prescribed), share in [0, 1].",
     (Param("share", 0.0, 1.0, 0.0, "-"),), ("kinematics:*", "marker:*", "contact:*"), "knee",
-    _deform, lambda m: np.array([m]), requires=("readysim_mj.knee.equilibrium.settle_frames",),
-    available=lambda inp: _knee_stage() is not None and _has_knee(inp)))
+    _deform, lambda m: np.array([m]), available=_can_deform))
 
 
 def families() -> list[str]:

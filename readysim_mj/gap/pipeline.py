@@ -8,7 +8,9 @@ groups:
 
 - ``marker`` (m): model marker positions at the IK pose, columns ``NAME.x|y|z``;
 - ``kinematics`` (rad, m): knee flexion and the 5 secondary tibiofemoral coordinates;
-- ``torque`` (N m): inverse-dynamics torques of the hip, knee and ankle coordinates;
+- ``torque`` (N m): inverse-dynamics torques of the hip, knee and ankle coordinates (the knee
+  flexion torque of the prescribed knee: its secondary generalized forces coupled in through
+  the spline's slope, so muscles acting on the patella have a knee moment arm);
 - ``activation`` (-): static-optimization activations per muscle.
 
 Stages. Knee table: the secondary coordinates settled (ligaments and contact, the model's own
@@ -22,6 +24,11 @@ minimise sum a^2 + w sum x_res^2 subject to the torques of the primary leg coord
 DAQP), with lower bounds = the activation floor; a compliant tendon (strain ``tendon_strain``
 at F0) is handled by sequential linearisation of the Hill tendon force in activation.
 A stage whose inputs an effect does not touch is reused from a cached run (``reuse``).
+A deformable knee (``extra['knee_deformable_share']`` = s > 0): the secondary coordinates are
+prescribed + s (settled - prescribed), settled per frame under the prescribed-knee run's poses,
+muscle forces and plate loads (:mod:`readysim_mj.gap.deform`); IK, ID and SO then run on them
+(the SO's coupling keeps the prescription's slope: the settled offset is taken as independent of
+flexion).
 """
 
 from __future__ import annotations
@@ -111,6 +118,7 @@ class RunOutput:
     activation: np.ndarray
     muscle_force: np.ndarray
     table: np.ndarray
+    knee_settle: Any = None
 
 
 def make_inputs(pkg: Any, time: np.ndarray, markers: np.ndarray | None, loads: Any,
@@ -186,6 +194,32 @@ def _secondary_fn(table: np.ndarray, cmap: Any):
     return fill
 
 
+def _secondary_slope(table: np.ndarray, cmap: Any, flex: np.ndarray) -> np.ndarray:
+    """d q / d knee_flex (n, nc) of the prescribed knee: the knee table spline's derivative on
+    the secondary columns (0 elsewhere; 0 outside the table's flexion range, where it is clamped)."""
+    from scipy.interpolate import CubicSpline
+
+    from readysim_mj.mjcf.default_model import SECONDARY
+
+    flex = np.asarray(flex, float)
+    out = np.zeros((flex.size, len(cmap.coordinates)))
+    sec = [cmap.index(s) for s in SECONDARY if s in cmap.coordinates]
+    if sec:
+        d = CubicSpline(np.array(KNEE_GRID), table[:, sec], axis=0).derivative()
+        inside = (flex >= KNEE_GRID[0]) & (flex <= KNEE_GRID[-1])
+        out[:, sec] = d(np.clip(flex, KNEE_GRID[0], KNEE_GRID[-1])) * inside[:, None]
+    return out
+
+
+def _couple(tau: np.ndarray, slope: np.ndarray, ki: int) -> np.ndarray:
+    """Generalized forces of the prescribed-knee leg: the knee flexion row gains the secondary
+    rows through the coupling, tau_flex + sum_s tau_s dq_s/dflex (virtual work); the secondary
+    rows are left as they are (constraint forces of the prescription)."""
+    out = np.array(tau, float)
+    out[:, ki] = tau[:, ki] + np.sum(tau * slope, axis=1)
+    return out
+
+
 # ------------------------------------------------------------------------------ markers / IK
 
 
@@ -219,8 +253,10 @@ def marker_positions(inp: RunInputs, q: np.ndarray, data: Any = None) -> np.ndar
     return out
 
 
-def _ik(inp: RunInputs, fill, q_init: np.ndarray, iters: int = 6) -> np.ndarray:
-    """``q_init``: (nc,) start of the first frame, or (n, nc) a start per frame."""
+def _ik(inp: RunInputs, fill, q_init: np.ndarray, iters: int = 6,
+        offsets: np.ndarray | None = None) -> np.ndarray:
+    """``q_init``: (nc,) start of the first frame, or (n, nc) a start per frame; ``offsets``
+    (n, nc): added to the prescribed secondary coordinates of each frame (a settled knee)."""
     model, cmap = inp.model, inp.cmap
     data = mujoco.MjData(model)
     sids, bids = _marker_frames(inp)
@@ -228,6 +264,14 @@ def _ik(inp: RunInputs, fill, q_init: np.ndarray, iters: int = 6) -> np.ndarray:
     prim = np.array([cmap.index(c) for c in PRIMARY if c in cmap.coordinates])
     lo, hi = cmap.ranges[prim, 0], cmap.ranges[prim, 1]
     sw = np.sqrt(inp.marker_weight)
+    cur = [np.zeros(len(cmap.coordinates))]  # this frame's settled-knee offset
+    if offsets is not None:
+        prescribed = fill
+
+        def fill(qv: np.ndarray, flex: Any) -> np.ndarray:  # noqa: F811 - prescribed + offset
+            prescribed(qv, flex)
+            qv += cur[0]
+            return qv
 
     carriers = all(lk.function is None for lk in cmap.links if lk.coordinate is not None)
     adr = np.array([lk.qpos_adr for lk in cmap.links if lk.coordinate is not None], int)
@@ -253,6 +297,8 @@ def _ik(inp: RunInputs, fill, q_init: np.ndarray, iters: int = 6) -> np.ndarray:
     for i in range(n):
         if starts.ndim == 2:
             q = starts[i].copy()
+        if offsets is not None:
+            cur[0] = offsets[i]
         meas = inp.markers[i]
         ok = np.all(np.isfinite(meas), axis=1)
         if ok.sum() < 4:
@@ -324,8 +370,14 @@ def _tendon_params(inp: RunInputs):
                        curve_params=cps)
 
 
-def _so(inp: RunInputs, kin: Any, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Activations (n, M) and muscle forces (n, M) of the torque rows TORQUE_COORDS."""
+def _so(inp: RunInputs, kin: Any, tau: np.ndarray,
+        slope: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Activations (n, M) and muscle forces (n, M) of the torque rows TORQUE_COORDS.
+
+    ``slope`` (n, nc): d q / d knee_flex of the prescribed secondary coordinates; the moment
+    arms are then total derivatives -dL/dq through the coupling (a quadriceps pulls the
+    patella, whose prescribed motion turns it into a knee extensor), matching ``tau`` coupled by
+    :func:`_couple`."""
     import daqp
 
     from readysim_mj.knee.ligaments import tendon_jacobian
@@ -336,6 +388,10 @@ def _so(inp: RunInputs, kin: Any, tau: np.ndarray) -> tuple[np.ndarray, np.ndarr
     cmap = inp.cmap
     rows = [cmap.index(c) for c in TORQUE_COORDS if c in cmap.coordinates]
     qpos, qvel, _, J = map_state(idm, kin.q, kin.qdot, kin.qddot)
+    if slope is not None:
+        ki = cmap.index("knee_flex_r")
+        J = J.copy()
+        J[:, :, ki] += np.einsum("nqc,nc->nq", J, slope)
     data = mujoco.MjData(idm.model)
     n, m = kin.n, inp.hill.n
     L, V, R = np.zeros((n, m)), np.zeros((n, m)), np.zeros((n, len(rows), m))
@@ -421,20 +477,45 @@ def run_pipeline(inp: RunInputs, *, q_known: np.ndarray | None = None, start: st
     cmap = inp.cmap
     table = knee_table(inp) if s <= 0 else reuse.table
     fill = _secondary_fn(table, cmap)
+    share = float(inp.extra.get("knee_deformable_share", 0.0))
+    settle, offsets = None, None
+    if share > 0 and s <= 1:
+        settle = _knee_settle(inp, fill, q_known, reuse)
+        offsets = share * settle.offsets
     if s <= 1:
         if q_known is not None:
             q = np.array(q_known, float)
             fill(q, q[:, cmap.index("knee_flex_r")])
+            if offsets is not None:
+                q += offsets
         else:
             q0 = cmap.defaults.copy()
-            q = _ik(inp, fill, q0 if reuse is None else reuse.q)
+            q = _ik(inp, fill, q0 if reuse is None else reuse.q, offsets=offsets)
     else:
         q = reuse.q
     if s <= 2:
         kin = _kinematics(inp, q)
-        tau = inverse_dynamics(_pkg(inp), kin, _loads(inp)).generalized_forces
+        ki = cmap.index("knee_flex_r")
+        slope = _secondary_slope(table, cmap, kin.q[:, ki])
+        tau = _couple(inverse_dynamics(_pkg(inp), kin, _loads(inp)).generalized_forces, slope, ki)
     else:
         kin, tau = _kinematics(inp, q), reuse.tau
-    act, frc = _so(inp, kin, tau)
+        slope = _secondary_slope(table, cmap, kin.q[:, cmap.index("knee_flex_r")])
+    act, frc = _so(inp, kin, tau, slope)
     return RunOutput(channels=_channels(inp, q, tau, act), q=q, tau=tau, activation=act,
-                     muscle_force=frc, table=table)
+                     muscle_force=frc, table=table,
+                     knee_settle=settle if settle is not None else (reuse.knee_settle if reuse and s > 1 else None))
+
+
+def _knee_settle(inp: RunInputs, fill, q_known: np.ndarray | None, reuse: RunOutput | None):
+    """Per-frame settled knee offsets (:func:`readysim_mj.gap.deform.settle_frames`) at the
+    poses and muscle forces of the prescribed-knee run: ``reuse`` (the baseline) when given,
+    else a run of ``inp`` without the deformable knee."""
+    from readysim_mj.gap.deform import SETTLE_STEP, settle_frames
+
+    if reuse is None:
+        extra = {k: v for k, v in inp.extra.items() if k != "knee_deformable_share"}
+        reuse = run_pipeline(inp.replace(extra=extra), q_known=q_known)
+    q = np.array(reuse.q, float)
+    fill(q, q[:, inp.cmap.index("knee_flex_r")])  # prescribed by this run's knee table
+    return settle_frames(inp, q, reuse.muscle_force, int(inp.extra.get("knee_settle_step", SETTLE_STEP)))

@@ -142,7 +142,8 @@ def save_twin(twin: Any, folder: str | Path, package: str = "default",
     doc = {"format": TWIN_FORMAT, "package": str(package), "marker_names": list(twin.inputs.marker_names),
            "split_label": "split", "train": "train", "test": "test", "seed": int(twin.seed),
            "noise": asdict(twin.noise), "effect_specs": list(specs or []),
-           "truth": {k: np.asarray(v, float).tolist() for k, v in twin.truth.items()}, "loads": loads}
+           "truth": {k: np.asarray(v, float).tolist() for k, v in twin.truth.items()}, "loads": loads,
+           "truth_meta": getattr(twin, "meta", {}) or {}}
     (out / "twin.json").write_text(json.dumps(doc, indent=2))
     return out
 
@@ -192,4 +193,5 @@ def load_twin(folder: str | Path, package: Any = None) -> Any:
         raise FormatError("noise: expected marker_mm, kin_deg, kin_mm, force_pct", d / "twin.json") from None
     truth = {k: np.asarray(v, float) for k, v in doc.get("truth", {}).items()}
     return Twin(measurement=meas, inputs=inputs, truth=truth, train=lab == doc.get("train", "train"),
-                test=lab == doc.get("test", "test"), seed=int(doc.get("seed", 0)), noise=noise)
+                test=lab == doc.get("test", "test"), seed=int(doc.get("seed", 0)), noise=noise,
+                meta=doc.get("truth_meta", {}) if isinstance(doc.get("truth_meta"), dict) else {})

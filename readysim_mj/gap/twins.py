@@ -8,14 +8,18 @@ knee kinematics (``kin_deg`` 0.5 deg, ``kin_mm`` 0.5 mm), torques and activation
 (``force_pct`` 5 % of each channel's RMS, at least 2 N m and 0.01). A COP offset is a registration error of the plates:
 the "measured" plates carry the true COP minus the offset. The diagnosis sees only the
 measurement and the baseline model: the truth parameters stay in ``Twin.truth`` for scoring.
-(Contact effects, once they exist, must build their truth with the elastic-foundation
-reference, not the soft contact the baseline uses.)
+Knee deformability: the truth's secondary knee coordinates are settled per frame by
+ligaments and contact (:mod:`readysim_mj.gap.deform`: ``solve_secondary`` with
+``contact='auto'``, the elastic foundation where the contact pairs name meshes, MuJoCo's contact
+of primitive geoms on the built-in model; ``Twin.meta['knee_settle']`` says which), while the
+baseline prescribes them by splines of flexion; the truth settles every frame (the diagnosis's
+effect every ``SETTLE_STEP``-th frame, splined in time), at the true poses.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -39,7 +43,9 @@ class NoiseSpec:
 @dataclass(frozen=True, eq=False)
 class Twin:
     """measurement: the noisy channels (labels 'cycle', 'split'); inputs: baseline RunInputs on
-    the measured markers and plates; truth: {effect: params}; train/test: frame masks."""
+    the measured markers and plates; truth: {effect: params}; train/test: frame masks;
+    meta: how the truth was made (``knee_settle``: the settled knee's solver, contact law and
+    convergence, when knee deformability is withheld)."""
 
     measurement: Measurement
     inputs: RunInputs
@@ -48,6 +54,7 @@ class Twin:
     test: np.ndarray
     seed: int
     noise: NoiseSpec
+    meta: dict[str, Any] = field(default_factory=dict)
 
 
 def parse_effect_spec(specs: Sequence[str]) -> dict[str, np.ndarray]:
@@ -150,6 +157,8 @@ def make_twin(pkg, effects: Mapping[str, np.ndarray], noise: NoiseSpec | None = 
 
     meas_loads = replace(loads, point=meas_pt)
     truth_inp = truth_inp.replace(loads=meas_loads)
+    if "knee_deformable_share" in truth_inp.extra:  # the truth settles every frame
+        truth_inp = truth_inp.replace(extra={**truth_inp.extra, "knee_settle_step": 1})
     out = run_pipeline(truth_inp, q_known=q)
     ch = {}
     for g, cs in out.channels.items():
@@ -166,8 +175,13 @@ def make_twin(pkg, effects: Mapping[str, np.ndarray], noise: NoiseSpec | None = 
     meas = Measurement(time=t, channels=ch, labels=labels)
     xyz = ch["marker"].values.reshape(len(t), -1, 3)
     base = make_inputs(pkg, t, xyz, meas_loads, base_true.marker_names)
+    meta: dict[str, Any] = {}
+    if out.knee_settle is not None:
+        meta["knee_settle"] = {**out.knee_settle.summary(), "truth": "secondary knee DOFs settled "
+                               "per frame by ligaments and contact", "baseline": "secondary knee "
+                               "DOFs prescribed by cubic splines of knee flexion (the knee table)"}
     return Twin(measurement=meas, inputs=base, truth={k: np.asarray(v, float) for k, v in effects.items()},
-                train=cyc == 0, test=cyc == 1, seed=seed, noise=noise)
+                train=cyc == 0, test=cyc == 1, seed=seed, noise=noise, meta=meta)
 
 
 def score_twin(twin: Any, diag: Any) -> dict[str, Any]:
