@@ -135,7 +135,7 @@ def test_fit_package_writes_params_and_errors(tmp_path):
     mf = new.meta["muscles"][0]["mujoco_fit"]
     assert mf["force_rms_norm"] == pytest.approx(f.rms)
     np.testing.assert_allclose(new.model.actuator_gainprm[0, :9], f.params.prm, rtol=1e-12)
-    np.testing.assert_allclose(new.model.actuator_biasprm[0, :9], f.params.prm, rtol=1e-12)
+    np.testing.assert_allclose(new.model.actuator_biasprm[0, :9], f.params.bias_prm, rtol=1e-12)
     np.testing.assert_allclose(new.model.actuator_lengthrange[0], f.params.lengthrange)
     assert float(np.atleast_1d(new.model.actuator_damping[0])[0]) == pytest.approx(f.params.damping)
     json.dumps(mf)  # plain JSON

@@ -5,6 +5,9 @@ model): converts the model, fits every muscle (``readysim_mj.muscles.fit.fit_mod
 the RMS of (T_mujoco - F_hill)/F0 per muscle on a grid of poses midway between the fitting
 grid's nodes, activations 0.05/0.5/1 at zero speed (with-speed errors reported beside), Hill
 with the model's tendon (compliant for lenhart2015); the formula is checked against mj_forward.
+The fitted actuators have their own passive curve (biasprm apart from gainprm, see
+``readysim_mj.muscles.fit``); muscles left above the median target are listed with what limits
+them (the error of a fit to the same muscle with a rigid tendon tells the compliance's share).
 
 bench muscle-force: Hill reference (compliant, vectorised) and MuJoCo (mj_kinematics, mj_comPos,
 mj_tendon, mj_transmission, mj_fwdActuation per pose: what a muscle force needs, no collision) forces of all muscles at 10,000 random poses (quick: 300), activation
@@ -67,6 +70,7 @@ def validate_muscle_fit(ctx: CheckContext) -> CheckResult:
              "rms_with_speed": f.rms_dynamic, "rms_vs_rigid_hill": f.rms_vs_rigid,
              "rms_rigid_fit": f.rms_rigid_fit, "rms_before": f.rms_before,
              "L0_over_lopt": f.params.L0 / float(pkg.meta["muscles"][i]["optimal_fiber_length"]),
+             "passive_onset_m": f.params.passive_onset, "passive_width_m": f.params.passive_width,
              "matched": f.matched, "reason": f.reason} for i, f in enumerate(fits)]
     arr = lambda k: np.array([getattr(f, k) for f in fits])  # noqa: E731
     metrics: dict[str, Any] = {
@@ -82,6 +86,8 @@ def validate_muscle_fit(ctx: CheckContext) -> CheckResult:
         "force_rms_norm_rigid_fit_median": float(np.median(arr("rms_rigid_fit"))),
         "force_rms_norm_before_median": float(np.nanmedian(arr("rms_before"))),
         "n_not_matched": int(sum(not f.matched for f in fits)),
+        "n_above_median_target": int(sum(f.rms > MEDIAN_MAX for f in fits)),
+        "n_compliance_limited": len(_compliance_limited(fits)),
         "formula_vs_mj_forward_max_err_norm": res.verify_max_err,
         "fit_wall_s": res.wall_s,
     }
@@ -93,10 +99,20 @@ def validate_muscle_fit(ctx: CheckContext) -> CheckResult:
         "MyoConverter's committed fits (activation 1 only): median 0.035-0.058",
     ]
     notes += [f"{f.name}: {f.reason}" for f in fits if not f.matched]
+    notes += [f"{f.name}: RMS {f.rms:.4f} F0 (a = 0.05/0.5/1: "
+              f"{'/'.join(f'{x:.4f}' for x in f.rms_by_activation)}); fitted to the same muscle with "
+              f"a rigid tendon {f.rms_rigid_fit:.4f}: the tendon's compliance (fibre length at a "
+              "given tendon length moves with activation; MuJoCo's force is linear in activation "
+              "at a given length)" for f in _compliance_limited(fits)]
     return CheckResult(metrics, {"force_rms_norm_median": ("<=", MEDIAN_MAX),
                                  "force_rms_norm_max": ("<=", MAX_MAX),
                                  "formula_vs_mj_forward_max_err_norm": ("<=", 1e-9)},
                        notes, {"muscles": rows})
+
+
+def _compliance_limited(fits) -> list:
+    """Fits above the median target whose rigid-tendon fit is under 0.7 of their error."""
+    return [f for f in fits if f.rms > MEDIAN_MAX and f.rms_rigid_fit < 0.7 * f.rms]
 
 
 def _bench_poses(pkg, n: int, seed: int) -> np.ndarray:

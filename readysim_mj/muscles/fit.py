@@ -16,6 +16,18 @@ normalised speed
 - FP (measured on MuJoCo 4.0.1, not the cubic of older releases): 0 for x <= 1,
   0.5 fpmax ((x - 1)/(b - 1))^2 on [1, b], 0.5 fpmax (1 + 2 (x - b)/(b - 1)) above b.
 
+The gain (FL FV, from ``gainprm``) and the bias (FP, from ``biasprm``) are separate MuJoCo
+functions (mju_muscleGain, mju_muscleBias) with separate parameter vectors that share only the
+actuator's lengthrange. MJCF's ``<muscle>`` writes one vector into both, which ties the passive
+curve's onset to the active curve's peak (x = 1) and its width to lmax; Millard's passive fibre
+curve starts near the fibre's optimal length, but along the tendon (compliant tendon, pennation)
+it does not start at the active peak, and its stiffness is not tied to the active curve's width.
+The fit therefore gives the bias its own range and lmax (``MujocoMuscleParams.passive_onset``:
+the tendon length where FP starts, ``passive_width``: the tendon lengthening over which it rises
+to fpmax / 2) while the actuator stays a MuJoCo muscle (dyntype, gaintype and biastype muscle;
+written as ``<general ... gaintype="muscle" biastype="muscle">``). ``passive="coupled"`` keeps
+biasprm = gainprm (what ``<muscle>`` can write).
+
 ``mujoco_tension`` evaluates this vectorised; ``verify_against_mj_forward`` checks it against
 ``mj_forward`` on the package model (agreement ~1e-13 F0). The actuator's ``damping`` (MuJoCo
 4.0: a viscous force -d v on its tendon, in qfrc_passive) stands in for Millard's fibre damping,
@@ -27,8 +39,14 @@ everything else at its default) x activations {0.05, 0.5, 1} x tendon speeds {0,
 l_opt}, Hill force along the tendon from ``hill_force`` (compliant tendon by default: OpenSim's
 Millard default; at nonzero speed the fibre takes OpenSim's stiffness share of the speed). Free:
 L_T and L0 of the mapping (stored as ``range`` with lengthrange = the tendon's min/max over the
-grid: only the affine map matters), force, lmin, lmax, vmax, fpmax, fvmax, damping. Errors are
-measured on a second grid midway between the fitting grid's nodes.
+grid: only the affine map matters), force, lmin, lmax, vmax, fpmax, fvmax, damping and the passive
+curve's onset and width. One bounded least squares (scipy ``least_squares``, trust-region
+reflective) over all of them and all activations and speeds at once; the zero-speed rows weigh
+``STATIC_WEIGHT`` times a moving row (the zero-speed error is what ``validate muscle-fit``
+scores; the speeds keep vmax, fvmax and the damping determined). It starts from the coupled fit's
+optimum (the same curve: onset at x = 1, width (lmax - 1)/2 L0; where that lies inside the free
+fit's bounds the result is no worse on the fitting grid) and from the Hill fibre's own passive
+onset. Errors are measured on a second grid midway between the fitting grid's nodes.
 """
 
 from __future__ import annotations
@@ -48,6 +66,7 @@ from readysim_mj.errors import ModelError, ReadySimError
 __all__ = [
     "ACTIVATIONS",
     "SPEED_FRACTION",
+    "STATIC_WEIGHT",
     "MujocoMuscleParams",
     "MuscleSamples",
     "MuscleFit",
@@ -67,6 +86,9 @@ _dc = dataclass(frozen=True)
 _MINVAL = 1e-15  # mjMINVAL
 ACTIVATIONS = (0.05, 0.5, 1.0)
 SPEED_FRACTION = 0.25  # moderate tendon speed, in v_max l_opt
+#: residual weight of a zero-speed sample relative to a moving one (cost weight: its square)
+STATIC_WEIGHT = 2.0
+PassiveMode = Literal["free", "coupled"]
 SECONDARY_HALF_RANGE = 0.6  # rad, sampling half-width of a secondary coordinate (fallback only)
 #: grid nodes per crossed coordinate, by the number of coordinates crossed
 _NODES = {1: 41, 2: 21, 3: 11, 4: 7, 5: 5}
@@ -77,7 +99,9 @@ TendonMode = Literal["rigid", "compliant", "model"]
 @_dc
 class MujocoMuscleParams:
     """One MuJoCo muscle: range (L0 units), force F (N), lmin, lmax, vmax (L0/s), fpmax, fvmax,
-    lengthrange (m, the tendon lengths mapped to ``range``) and actuator damping (N s/m)."""
+    lengthrange (m, the tendon lengths mapped to ``range``), actuator damping (N s/m), and the
+    passive curve's own onset (m, tendon length where FP starts) and width (m, tendon lengthening
+    from the onset to FP = fpmax / 2); onset/width None: biasprm = gainprm (MJCF ``<muscle>``)."""
 
     range: tuple[float, float]
     force: float
@@ -88,12 +112,28 @@ class MujocoMuscleParams:
     fvmax: float
     lengthrange: tuple[float, float]
     damping: float = 0.0
+    passive_onset: float | None = None
+    passive_width: float | None = None
 
     @property
     def prm(self) -> np.ndarray:
-        """gainprm/biasprm[:9] (scale 200, unused while force > 0)."""
+        """gainprm[:9] (scale 200, unused while force > 0); also biasprm when coupled."""
         return np.array([self.range[0], self.range[1], self.force, 200.0, self.lmin, self.lmax,
                          self.vmax, self.fpmax, self.fvmax], float)
+
+    @property
+    def bias_prm(self) -> np.ndarray:
+        """biasprm[:9]: the gain's vector with range and lmax moved so that x_bias = 1 at
+        ``passive_onset`` and b_bias = (1 + lmax_bias)/2 at onset + width (same L0)."""
+        p = self.prm
+        if self.passive_onset is None or self.passive_width is None:
+            return p
+        L0 = self.L0
+        lt = self.passive_onset - L0
+        p[0] = (self.lengthrange[0] - lt) / L0
+        p[1] = (self.lengthrange[1] - lt) / L0
+        p[5] = 1.0 + 2.0 * self.passive_width / L0
+        return p
 
     @property
     def L0(self) -> float:
@@ -107,7 +147,8 @@ class MujocoMuscleParams:
         return {"range": list(self.range), "force": self.force, "lmin": self.lmin, "lmax": self.lmax,
                 "vmax": self.vmax, "fpmax": self.fpmax, "fvmax": self.fvmax,
                 "lengthrange": list(self.lengthrange), "damping": self.damping,
-                "L0": self.L0, "LT": self.LT}
+                "L0": self.L0, "LT": self.LT, "passive_onset": self.passive_onset,
+                "passive_width": self.passive_width, "biasprm": self.bias_prm.tolist()}
 
 
 @_dc
@@ -191,17 +232,25 @@ class FitResult:
 # MuJoCo's muscle, vectorised
 
 
+def _norm_length(prm: np.ndarray, lr: np.ndarray, length: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """(x, L0) of MuJoCo's muscle: L0 = (lr1 - lr0)/(r1 - r0), x = r0 + (l - lr0)/L0."""
+    L0 = (lr[..., 1] - lr[..., 0]) / np.maximum(_MINVAL, prm[..., 1] - prm[..., 0])
+    return prm[..., 0] + (np.asarray(length, float) - lr[..., 0]) / np.maximum(_MINVAL, L0), L0
+
+
 def mujoco_tension(prm: np.ndarray, lengthrange: np.ndarray, length: np.ndarray,
-                   velocity: np.ndarray, act: np.ndarray, damping: np.ndarray | float = 0.0
-                   ) -> np.ndarray:
+                   velocity: np.ndarray, act: np.ndarray, damping: np.ndarray | float = 0.0,
+                   bias_prm: np.ndarray | None = None) -> np.ndarray:
     """Tension T = F (FL FV act + FP) + damping v (N, >= 0 pulls) of MuJoCo muscles.
 
-    ``prm``: (..., 9) gainprm layout, ``lengthrange``: (..., 2); the rest broadcast."""
+    ``prm``: (..., 9) gainprm layout, ``lengthrange``: (..., 2); the rest broadcast.
+    ``bias_prm``: biasprm (FP's range, force, lmax, fpmax); default ``prm``."""
     prm = np.asarray(prm, float)
+    bprm = prm if bias_prm is None else np.asarray(bias_prm, float)
     lr = np.asarray(lengthrange, float)
-    r0, r1, f, lmin, lmax, vmax, fpmax, fvmax = (prm[..., i] for i in (0, 1, 2, 4, 5, 6, 7, 8))
-    L0 = (lr[..., 1] - lr[..., 0]) / np.maximum(_MINVAL, r1 - r0)
-    x = r0 + (np.asarray(length, float) - lr[..., 0]) / np.maximum(_MINVAL, L0)
+    f, lmin, lmax, vmax, fvmax = (prm[..., i] for i in (2, 4, 5, 6, 8))
+    x, L0 = _norm_length(prm, lr, length)
     w = np.asarray(velocity, float) / np.maximum(_MINVAL, L0 * vmax)
     a = 0.5 * (lmin + 1.0)
     b = 0.5 * (1.0 + lmax)
@@ -215,24 +264,37 @@ def mujoco_tension(prm: np.ndarray, lengthrange: np.ndarray, length: np.ndarray,
     y = fvmax - 1.0
     fv = np.where(w <= -1.0, 0.0, np.where(w <= 0.0, (w + 1.0) ** 2,
                   np.where(w <= y, fvmax - (y - w) ** 2 / np.maximum(_MINVAL, y), fvmax)))
-    fp = np.where(x <= 1.0, 0.0, np.where(x <= b, 0.5 * fpmax * s3 * s3,
-                  0.5 * fpmax * (1.0 + 2.0 * s3 - 2.0)))
-    # above b: 0.5 fpmax (1 + 2 (x - b)/(b - 1)) = 0.5 fpmax (1 + 2 (s3 - 1))
-    return f * (fl * fv * np.asarray(act, float) + fp) + np.asarray(damping, float) * np.asarray(
+    # FP from the bias vector: 0.5 fpmax s^2 on [1, b], 0.5 fpmax (1 + 2 (s - 1)) above b
+    xb, _ = _norm_length(bprm, lr, length)
+    fb, fpmax = bprm[..., 2], bprm[..., 7]
+    sb = (xb - 1.0) / np.maximum(_MINVAL, 0.5 * (1.0 + bprm[..., 5]) - 1.0)
+    fp = np.where(xb <= 1.0, 0.0, np.where(sb <= 1.0, 0.5 * fpmax * sb * sb,
+                  0.5 * fpmax * (2.0 * sb - 1.0)))
+    return f * fl * fv * np.asarray(act, float) + fb * fp + np.asarray(damping, float) * np.asarray(
         velocity, float)
 
 
 def _params_from_vector(th: np.ndarray, lr: tuple[float, float]) -> MujocoMuscleParams:
-    lt, l0, f, lmin, lmax, vmax, fpmax, fvmax, damp = (float(v) for v in th)
+    """theta (9: coupled, 11: with passive onset and width) -> MujocoMuscleParams."""
+    lt, l0, f, lmin, lmax, vmax, fpmax, fvmax, damp = (float(v) for v in th[:9])
+    onset, width = (float(th[9]), float(th[10])) if len(th) == 11 else (None, None)
     return MujocoMuscleParams(((lr[0] - lt) / l0, (lr[1] - lt) / l0), f, lmin, lmax, vmax, fpmax,
-                              fvmax, (float(lr[0]), float(lr[1])), damp)
+                              fvmax, (float(lr[0]), float(lr[1])), damp, onset, width)
 
 
 def _tension_theta(th: np.ndarray, L: np.ndarray, V: np.ndarray, a: np.ndarray) -> np.ndarray:
-    """Tension for theta = (L_T, L0, F, lmin, lmax, vmax, fpmax, fvmax, d), x = (l - L_T)/L0."""
-    lt, l0, f, lmin, lmax, vmax, fpmax, fvmax, damp = th
+    """Tension for theta = (L_T, L0, F, lmin, lmax, vmax, fpmax, fvmax, d[, onset, width]),
+    x = (l - L_T)/L0; with onset/width the passive curve has x_p = (l - onset)/L0 + 1 and
+    b_p = 1 + width/L0 (9 entries: coupled, x_p = x)."""
+    lt, l0, f, lmin, lmax, vmax, fpmax, fvmax, damp = th[:9]
     prm = np.array([0.0, 1.0, f, 200.0, lmin, lmax, vmax, fpmax, fvmax])
-    return mujoco_tension(prm, np.array([lt, lt + l0]), L, V, a, damp)
+    bias = None
+    if len(th) == 11:
+        bias = prm.copy()
+        bias[0] = 1.0 - (th[9] - lt) / l0  # x_p = r0 + (l - lt)/l0 = 1 at the onset
+        bias[1] = bias[0] + 1.0  # same L0
+        bias[5] = 1.0 + 2.0 * th[10] / l0
+    return mujoco_tension(prm, np.array([lt, lt + l0]), L, V, a, damp, bias)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -470,25 +532,43 @@ def _starts(hp, i: int, L: np.ndarray) -> list[np.ndarray]:
     return [base, alt, mid]
 
 
-def _bounds(hp, i: int, L: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _free_starts(hp, i: int, th: np.ndarray) -> list[np.ndarray]:
+    """11-parameter starts from a coupled optimum ``th``: the same curve (onset at x = 1, width
+    (lmax - 1)/2 L0) and the Hill fibre's own passive onset (l_ts + l_opt cos(alpha))."""
+    lo = float(hp.optimal_fiber_length[i])
+    lts = float(hp.tendon_slack_length[i])
+    cos = math.cos(float(hp.pennation_angle_at_optimal[i]))
+    same = np.r_[th, th[0] + th[1], 0.5 * (th[4] - 1.0) * th[1]]
+    hill = np.r_[th, lts + lo * cos, 0.4 * lo * cos]
+    hill[6] = max(float(th[6]), 0.5)
+    return [same, hill]
+
+
+def _bounds(hp, i: int, L: np.ndarray, n: int = 9) -> tuple[np.ndarray, np.ndarray]:
+    """Bounds of theta (9 coupled, 11 with the passive onset and width)."""
     f0 = float(hp.max_isometric_force[i])
     lo = float(hp.optimal_fiber_length[i])
     vmax = float(hp.max_contraction_velocity[i])
-    lower = np.array([float(L.min()) - 6 * lo, 0.1 * lo, 0.05 * f0, 0.0, 1.05, 0.1, 0.0, 1.001, 0.0])
+    lower = np.array([float(L.min()) - 6 * lo, 0.1 * lo, 0.05 * f0, 0.0, 1.05, 0.1, 0.0, 1.001, 0.0,
+                      float(L.min()) - 3 * lo, 0.02 * lo])
     upper = np.array([float(L.max()), 6 * lo, 5 * f0, 0.95, 3.0, 20 * vmax, 20.0, 3.0,
-                      10 * f0 / (vmax * lo)])
-    return lower, upper
+                      10 * f0 / (vmax * lo), float(L.max()) + 2 * lo, 6 * lo])
+    return lower[:n], upper[:n]
 
 
 def _fit_one(hp, i: int, L: np.ndarray, V: np.ndarray, a: np.ndarray, F: np.ndarray,
-             x0: Sequence[np.ndarray]) -> tuple[np.ndarray, int]:
+             x0: Sequence[np.ndarray], static_weight: float = 1.0) -> tuple[np.ndarray, int]:
+    """Bounded least squares of w (T(theta) - F)/F0 from each start (all of one length: 9 or
+    11), w = ``static_weight`` at zero speed and 1 elsewhere; the best optimum and the count of
+    function evaluations."""
     from scipy.optimize import least_squares
 
     f0 = float(hp.max_isometric_force[i])
-    lb, ub = _bounds(hp, i, L)
+    lb, ub = _bounds(hp, i, L, len(x0[0]))
+    w = np.where(np.asarray(V) == 0, static_weight, 1.0) / f0
 
     def res(th: np.ndarray) -> np.ndarray:
-        return (_tension_theta(th, L, V, a) - F) / f0
+        return w * (_tension_theta(th, L, V, a) - F)
 
     best, best_cost, nfev = None, math.inf, 0
     for s in x0:
@@ -552,13 +632,26 @@ def _targets(hp, fit_s: Sequence[MuscleSamples], chk_s: Sequence[MuscleSamples],
     return out
 
 
+def _fit_theta(hp, i: int, L, V, a, F, passive: PassiveMode, static_weight: float,
+               warm: Sequence[np.ndarray] = ()) -> tuple[np.ndarray, int]:
+    """Coupled fit from the Hill-derived starts (and ``warm`` 9-vectors); with ``passive='free'``
+    then the 11-parameter fit from that optimum and the Hill passive onset."""
+    th, nfev = _fit_one(hp, i, L, V, a, F, [*(w[:9] for w in warm), *_starts(hp, i, L)],
+                        static_weight)
+    if passive == "free":
+        th, n2 = _fit_one(hp, i, L, V, a, F, _free_starts(hp, i, th), static_weight)
+        nfev += n2
+    return th, nfev
+
+
 def _fit_targets(hp, i: int, fit_samples: MuscleSamples, t: _Targets, tendon: TendonMode,
-                 before: MujocoMuscleParams | None, limit: float) -> MuscleFit:
+                 before: MujocoMuscleParams | None, limit: float,
+                 passive: PassiveMode = "free", static_weight: float = STATIC_WEIGHT) -> MuscleFit:
     L = fit_samples.lengths
     lr = (float(L.min()), float(max(L.max(), L.min() * 1.001 + 1e-6)))
-    th, nfev = _fit_one(hp, i, *t.fit, t.F_fit, _starts(hp, i, L))
+    th, nfev = _fit_theta(hp, i, *t.fit, t.F_fit, passive, static_weight)
     if tendon != "rigid":
-        th_r, n2 = _fit_one(hp, i, *t.fit, t.F_fit_rigid, [th, _starts(hp, i, L)[0]])
+        th_r, n2 = _fit_theta(hp, i, *t.fit, t.F_fit_rigid, passive, static_weight, [th])
         nfev += n2
     else:
         th_r = th
@@ -571,7 +664,8 @@ def _fit_targets(hp, i: int, fit_samples: MuscleSamples, t: _Targets, tendon: Te
     vs_rigid = _rms(((Tc - t.F_check_rigid) / f0)[static])
     rigid_fit = _rms(((_tension_theta(th_r, Lc, Vc, ac) - t.F_check_rigid) / f0)[static])
     if before is not None:
-        T0 = mujoco_tension(before.prm, np.array(before.lengthrange), Lc, Vc, ac, before.damping)
+        T0 = mujoco_tension(before.prm, np.array(before.lengthrange), Lc, Vc, ac, before.damping,
+                            before.bias_prm)
         rms_before = _rms(((T0 - t.F_check) / f0)[static])
     else:
         rms_before = math.nan
@@ -586,13 +680,24 @@ def _fit_targets(hp, i: int, fit_samples: MuscleSamples, t: _Targets, tendon: Te
 
 def fit_muscle(hp, fit_samples: MuscleSamples, check_samples: MuscleSamples | None = None, *,
                tendon: TendonMode = "compliant", before: MujocoMuscleParams | None = None,
-               limit: float = 0.08) -> MuscleFit:
+               limit: float = 0.08, passive: PassiveMode = "free",
+               static_weight: float = STATIC_WEIGHT) -> MuscleFit:
     """Fit one muscle (``hp``: its HillParams alone) on ``fit_samples``' lengths; errors on
-    ``check_samples`` (default: the same). ``limit``: RMS (F0) above which it is 'not matched'."""
+    ``check_samples`` (default: the same). ``limit``: RMS (F0) above which it is 'not matched';
+    ``passive``: 'free' (own passive onset/width) or 'coupled' (biasprm = gainprm);
+    ``static_weight``: residual weight of the zero-speed rows."""
     if hp.n != 1:
         raise ModelError(f"fit_muscle takes the HillParams of one muscle, got {hp.n}")
+    _check_options(passive, static_weight)
     t = _targets(hp, [fit_samples], [check_samples or fit_samples], tendon)[0]
-    return _fit_targets(hp, 0, fit_samples, t, tendon, before, limit)
+    return _fit_targets(hp, 0, fit_samples, t, tendon, before, limit, passive, static_weight)
+
+
+def _check_options(passive: str, static_weight: float) -> None:
+    if passive not in ("free", "coupled"):
+        raise ModelError(f"passive must be 'free' or 'coupled', got {passive!r}")
+    if not (math.isfinite(static_weight) and static_weight > 0):
+        raise ModelError(f"static_weight must be a positive number, got {static_weight!r}")
 
 
 def _current_params(pkg, actuator: str) -> MujocoMuscleParams | None:
@@ -605,14 +710,26 @@ def _current_params(pkg, actuator: str) -> MujocoMuscleParams | None:
     p = m.actuator_gainprm[i]
     damp = float(np.atleast_1d(m.actuator_damping[i])[0]) if hasattr(m, "actuator_damping") else 0.0
     force = float(p[2]) if p[2] > 0 else float(p[3] / max(_MINVAL, m.actuator_acc0[i]))
-    return MujocoMuscleParams((float(p[0]), float(p[1])), force, *(float(v) for v in p[4:9]),
-                              (float(m.actuator_lengthrange[i, 0]), float(m.actuator_lengthrange[i, 1])),
-                              damp)
+    lr = (float(m.actuator_lengthrange[i, 0]), float(m.actuator_lengthrange[i, 1]))
+    out = MujocoMuscleParams((float(p[0]), float(p[1])), force, *(float(v) for v in p[4:9]), lr,
+                             damp)
+    b = np.asarray(m.actuator_biasprm[i, :9], float)
+    L0b = (lr[1] - lr[0]) / max(_MINVAL, float(b[1] - b[0]))
+    if not np.array_equal(b, np.asarray(p[:9], float)) and math.isclose(L0b, out.L0, rel_tol=1e-9) \
+            and math.isclose(float(b[2]), force, rel_tol=1e-12) and math.isclose(
+                float(b[7]), out.fpmax, rel_tol=1e-12):
+        # a separate passive curve of the kind apply_fit writes (same L0, force and fpmax)
+        out = MujocoMuscleParams(out.range, force, out.lmin, out.lmax, out.vmax, out.fpmax,
+                                 out.fvmax, lr, damp, lr[0] + (1.0 - float(b[0])) * L0b,
+                                 0.5 * (float(b[5]) - 1.0) * L0b)
+    return out
 
 
 def fit_model(pkg, names: Sequence[str] | None = None, *, tendon: TendonMode = "model",
-              quick: bool = False, limit: float = 0.08, verify: bool = True) -> FitResult:
+              quick: bool = False, limit: float = 0.08, verify: bool = True,
+              passive: PassiveMode = "free", static_weight: float = STATIC_WEIGHT) -> FitResult:
     """Fit every muscle of a loaded ModelPackage (no writing); see the module docstring."""
+    _check_options(passive, static_weight)
     t0 = time.perf_counter()
     entries = _entries(pkg.meta, names)
     hp_all = hill_params_from_meta(entries)
@@ -620,7 +737,8 @@ def fit_model(pkg, names: Sequence[str] | None = None, *, tendon: TendonMode = "
     chk_s = muscle_samples(pkg, [e["name"] for e in entries], quick=quick, midpoints=True)
     targets = _targets(hp_all, fit_s, chk_s, tendon)
     fits = [_fit_targets(hp_all, i, fit_s[i], targets[i], tendon,
-                         _current_params(pkg, e.get("actuator", e["name"])), limit)
+                         _current_params(pkg, e.get("actuator", e["name"])), limit, passive,
+                         static_weight)
             for i, e in enumerate(entries)]
     res = FitResult(pkg.path, tuple(fits), math.nan, 0.0)
     err = math.nan
@@ -654,7 +772,7 @@ def apply_fit(pkg, result: FitResult):
         g[:9] = prm
         a.gainprm = g
         b = np.array(a.biasprm, float)
-        b[:9] = prm
+        b[:9] = f.params.bias_prm
         a.biasprm = b
         a.lengthrange = list(f.params.lengthrange)
         a.damping = [f.params.damping, 0.0, 0.0]
@@ -695,7 +813,8 @@ def verify_against_mj_forward(model, pkg, entries: Sequence[dict[str, Any]],
             mujoco.mj_forward(model, d)
             T_mj = -float(d.actuator_force[ai]) + damp * float(d.actuator_velocity[ai])
             T_f = float(mujoco_tension(model.actuator_gainprm[ai, :9], model.actuator_lengthrange[ai],
-                                       d.actuator_length[ai], d.actuator_velocity[ai], act, damp))
+                                       d.actuator_length[ai], d.actuator_velocity[ai], act, damp,
+                                       model.actuator_biasprm[ai, :9]))
             worst = max(worst, abs(T_mj - T_f) / max(f, _MINVAL))
     return worst
 
@@ -711,7 +830,8 @@ def _package_meshes(path: Path) -> dict[str, bytes]:
 
 def fit_package(package_path: str | Path, out_path: str | Path | None = None, *,
                 names: Sequence[str] | None = None, tendon: TendonMode = "model",
-                quick: bool = False, limit: float = 0.08) -> FitResult:
+                quick: bool = False, limit: float = 0.08, passive: PassiveMode = "free"
+                ) -> FitResult:
     """Fit the package's muscles and write the fitted actuators (gain/bias prm, lengthrange,
     damping) and ``meta['muscles'][i]['mujoco_fit']`` atomically to ``out_path`` (default: in
     place)."""
@@ -719,10 +839,11 @@ def fit_package(package_path: str | Path, out_path: str | Path | None = None, *,
 
     package_path = Path(package_path)
     pkg = load_package(package_path)
-    res = fit_model(pkg, names, tendon=tendon, quick=quick, limit=limit)
+    res = fit_model(pkg, names, tendon=tendon, quick=quick, limit=limit, passive=passive)
     spec, meta = apply_fit(pkg, res)
     meta["muscle_fit"] = {"median_force_rms_norm": res.median, "max_force_rms_norm": res.max,
                           "verify_max_err_norm": res.verify_max_err, "tendon": tendon,
+                          "passive": passive, "static_weight": STATIC_WEIGHT,
                           "quick": quick, "wall_s": res.wall_s}
     out = write_package(spec, meta, out_path or package_path, _package_meshes(package_path))
     return FitResult(Path(out), res.fits, res.verify_max_err, res.wall_s)
