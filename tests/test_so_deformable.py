@@ -219,20 +219,35 @@ def test_so_healthy_quick(shared_data: Path) -> None:
     assert m["ligament_total_peak_n"] > 0.0
 
 
-def test_equilibrate_and_sqp_agree_and_bad_method_raises() -> None:
-    """The default 'equilibrate' alternation (knee solver + activation QP) and the SQP find the
-    same frame on the slider pendulum; an unknown method is a clear error."""
+def test_methods_agree_and_bad_method_raises(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The default 'equilibrate' alternation, the 'trust' SQP and the plain SQP find the same
+    frame on the slider pendulum once the trust method's primary band is narrow; with its
+    default band (half residual_tol) it meets the band and costs no more than the exact-row
+    SQP (the band relaxes the rows); an unknown method is a clear error."""
+    import readysim_mj.so.deformable as deformable
+
     pkg = _slider_pendulum()
     kin = _kin(2)
     idr = inverse_dynamics(pkg, kin)
-    dm = deformable_model(pkg, None, SOSettings(mode="deformable"))
+    st = SOSettings(mode="deformable")
+    dm = deformable_model(pkg, None, st)
     args = (dm, kin.q[1], kin.qdot[1], idr.generalized_forces[1])
-    a = solve_frame_deformable(*args)
     b = solve_frame_deformable(*args, method="sqp")
-    assert bool(a["converged"]) and bool(b["converged"]), (a["status"], b["status"])
-    assert float(np.max(np.abs(a["secondary_residual"]))) <= SOSettings().eq_tol_force
-    np.testing.assert_allclose(a["secondary"], b["secondary"], atol=2e-4)
-    np.testing.assert_allclose(a["muscle_force"], b["muscle_force"], rtol=0.05, atol=1.0)
+    c = solve_frame_deformable(*args)  # default: equilibrate
+    assert bool(b["converged"]) and bool(c["converged"]), (b["status"], c["status"])
+    d = solve_frame_deformable(*args, method="trust")  # band 0.5 x residual_tol
+    assert bool(d["converged"]), d["status"]
+    prim = [j for j, n in enumerate(dm.som.idm.coordinates) if n not in dm.secondary_names]
+    assert float(np.max(np.abs(d["torque_residual"][prim]))) <= (
+        deformable.BAND_FRACTION * st.residual_tol + 0.05)
+    assert float(d["cost"]) <= float(b["cost"]) + 1e-9
+    monkeypatch.setattr(deformable, "BAND_FRACTION", 0.002)
+    a = solve_frame_deformable(*args, method="trust")
+    assert bool(a["converged"]), a["status"]
+    assert float(np.max(np.abs(a["secondary_residual"]))) <= st.eq_tol_force
+    for other in (b, c):
+        np.testing.assert_allclose(a["secondary"], other["secondary"], atol=2e-4)
+        np.testing.assert_allclose(a["muscle_force"], other["muscle_force"], rtol=0.05, atol=1.0)
     with pytest.raises(ReadySimError, match="method"):
         solve_frame_deformable(*args, method="newton")
 

@@ -34,6 +34,28 @@ optimal to tol_activation. Measured on lenhart2015 overground_17 (see the report
 change): the SQP below stalls at 14-1500x the tolerance; the alternation meets the strict
 tolerances on the frames it converges.
 
+Both 'equilibrate' and 'trust' (below) form K with the tensions following the fibre lengths
+at the current activations (``K_AT_ACTIVATIONS``: the derivative the activation update needs;
+the 'sqp' method keeps the tensions fixed), and a cold-started frame takes its first
+activations from a QP at its start pose before the first knee solve (``COLD_QP_FIRST``: a knee
+solve under passive tensions alone leaves the unloaded patella on its soft modes and stalls).
+No method puts a reserve on a secondary row (``_qp_rows``): the knee solver has none there, so
+a reserve the QP could use on the patella's coordinates held the patella instead of the
+quadriceps (measured on lenhart2015 overground_17: stance PF load 0.03 BW before, 0.16-0.41
+BW mid-stance after).
+
+Method 'trust': a trust-region SQP in the reduced space of settled knees: every iterate is a
+knee equilibrium (solved to ``SETTLE_TIGHT`` of the tolerances, re-settled under its own
+tensions), the QP's activation step is boxed (doubling after good steps, a quarter of the
+refused step after bad ones) and accepted on the l1 merit cost + ``MERIT_MU`` x the residuals'
+excess over the QP's bands (primary rows within ``BAND_FRACTION`` x residual_tol, secondary rows
+exact, the predicted secondary step weighted ``STEP_WEIGHT_TRUST`` and the slack
+``SLACK_WEIGHT_TRUST`` so that the step is the knee's response, not a lever along the patella's
+soft modes). Measured on lenhart2015 overground_17 (4 warm-chained mid-stance frames): it never
+accepts a worse iterate but stalls at activation proposals of 0.05-0.1 where the refused steps'
+residuals miss the linear prediction by ~0.02 N m, and it costs twice the CPU of
+'equilibrate', whose loads it matches (TF within 0.1 BW); it is not the default.
+
 Method 'sqp' (the former default), sequential linearisation (a trust-region SQP), per
 iteration k at q_s^k:
 
@@ -65,6 +87,7 @@ two, else MuJoCo's contact of the model's pairs (every explicit pair).
 
 from __future__ import annotations
 
+import logging
 import time as _time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -76,6 +99,8 @@ import numpy as np
 
 from readysim_mj.errors import ModelError, ReadySimError, SolverError
 from readysim_mj.knee.kinematics import side_loads
+
+_log = logging.getLogger(__name__)
 
 __all__ = [
     "DeformableModel",
@@ -107,6 +132,20 @@ FEASIBLE_STALL = 10  # equilibrate: feasible linearisations without settled acti
 FEASIBLE_PREFIX = "equilibrium met"  # status of a feasible frame whose activations did not settle
 RELAX_MIN = 0.05  # the smallest under-relaxation of the activation update (equilibrate)
 NONMONOTONE = 1.5  # a step may raise the merit by this factor (the contact force is rough)
+K_AT_ACTIVATIONS = True  # equilibrate: K with the tensions following the fibre lengths
+DEFAULT_METHOD = "equilibrate"  # solve_frame_deformable's method when none is given
+STEP_WEIGHT_TRUST = 300.0  # trust: cost weight on the predicted secondary step (per m): 1 mm
+#   costs as much as 0.3 activation; the step is the knee's response, not a lever along the
+#   patella's soft modes
+SLACK_WEIGHT_TRUST = 1e4  # trust: cost weight on the secondary rows' slack (per N): a cheap
+#   slack lets the step slide along the soft modes the rows would forbid
+BAND_FRACTION = 0.5  # trust: the QP's primary rows within this fraction of residual_tol
+MERIT_MU = 10.0  # trust: l1 penalty on the residuals in the merit, per N m (rotations) or N
+TRUST_A0 = 0.1  # trust: first trust region on the activation step (warm start)
+TRUST_A_MIN = 1e-4  # trust: the trust region below which a frame stops as stalled
+SETTLE_TIGHT = 0.1  # trust: knee solves to this fraction of the equilibrium tolerances (the
+#   primary residuals follow the settled pose: a looser solve makes the merit noisy)
+COLD_QP_FIRST = True  # equilibrate, cold start: the first QP before the first knee solve
 
 
 @dataclass(frozen=True, eq=False)
@@ -396,7 +435,7 @@ def _static_nc(dm: DeformableModel, data: Any, qpos: np.ndarray, J: np.ndarray) 
 def solve_frame_deformable(dm: DeformableModel, q: np.ndarray, qdot: np.ndarray, tau: np.ndarray,
                            warm: Mapping[str, np.ndarray] | None = None,
                            data: Any | None = None, *,
-                           method: str = "equilibrate") -> dict[str, np.ndarray]:
+                           method: str | None = None) -> dict[str, np.ndarray]:
     """One deformable frame. q, qdot (nc,): the kinematics (secondary entries: the start when
     there is no warm start); tau (nc,): inverse dynamics at q. warm: the previous frame's result
     (its 'secondary', 'activation', 'reserve_control', 'muscle_force' start this one). Returns
@@ -411,8 +450,10 @@ def solve_frame_deformable(dm: DeformableModel, q: np.ndarray, qdot: np.ndarray,
     from readysim_mj.so.problem import frame_matrices
 
     t0, c0 = _time.perf_counter(), _time.process_time()
-    if method not in ("equilibrate", "sqp"):
-        raise ReadySimError(f"deformable method {method!r}, expected 'equilibrate' or 'sqp'")
+    method = DEFAULT_METHOD if method is None else method
+    if method not in ("trust", "equilibrate", "sqp"):
+        raise ReadySimError(f"deformable method {method!r}, expected 'trust', 'equilibrate' or "
+                            "'sqp'")
     som, st = dm.som, dm.som.settings
     idm = som.idm
     data = mujoco.MjData(idm.model) if data is None else data
@@ -459,10 +500,11 @@ def solve_frame_deformable(dm: DeformableModel, q: np.ndarray, qdot: np.ndarray,
     def merit(rp: np.ndarray, rs: np.ndarray) -> float:
         return float(np.sum(rp ** 2) + np.sum((rs * rscale) ** 2))
 
-    if method == "equilibrate":
+    if method in ("equilibrate", "trust"):
+        loop = _equilibrate_loop if method == "equilibrate" else _trust_loop
         try:
-            out = _equilibrate_loop(dm, q, extra, qs, x, state, residual, static, warm is not None
-                                    and usable)
+            out = loop(dm, q, extra, qs, x, state, residual, static, warm is not None and usable,
+                       qdot)
             qs, x, F, rp, rs, converged, reason, it, cost = out
         except (SolverError, ReadySimError, np.linalg.LinAlgError) as e:
             S0 = state(qs)
@@ -534,7 +576,9 @@ def solve_frame_deformable(dm: DeformableModel, q: np.ndarray, qdot: np.ndarray,
 
 def _qp_step(som: Any, mats: Mapping[str, Any], A: np.ndarray, b: np.ndarray, x: np.ndarray,
              qs: np.ndarray, lo_x: np.ndarray, hi_x: np.ndarray, lo_s: np.ndarray, hi_s: np.ndarray,
-             trust: float, scale: np.ndarray) -> tuple[np.ndarray | None, bool, Any, np.ndarray, np.ndarray]:
+             trust: float, scale: np.ndarray, band: np.ndarray | None = None,
+             step_weight: float = STEP_WEIGHT, slack_weight: float = SLACK_WEIGHT,
+             ) -> tuple[np.ndarray | None, bool, Any, np.ndarray, np.ndarray]:
     """One linearised QP over z = (activations and reserves, secondary step, slacks): cost
     weights from the muscles plus STEP_WEIGHT on the step and SLACK_WEIGHT on the slacks, the
     step inside the trust region and the coordinate range. Returns (z clipped to its bounds, or
@@ -544,12 +588,12 @@ def _qp_step(som: Any, mats: Mapping[str, Any], A: np.ndarray, b: np.ndarray, x:
 
     ns = qs.shape[0]
     s_, o_ = _weights(som, mats["F1"], mats["P"])
-    sw = np.concatenate([s_, np.full(ns, STEP_WEIGHT) * scale, np.full(ns, SLACK_WEIGHT)])
+    sw = np.concatenate([s_, np.full(ns, step_weight) * scale, np.full(ns, slack_weight)])
     ow = np.concatenate([o_, np.zeros(2 * ns)])
     lo = np.concatenate([lo_x, np.maximum(-trust / scale, lo_s - qs), np.full(ns, -np.inf)])
     hi = np.concatenate([hi_x, np.minimum(trust / scale, hi_s - qs), np.full(ns, np.inf)])
     z0 = np.concatenate([x, np.zeros(2 * ns)])
-    zs, qp_ok, status, _ = solve_qp(som, A, b, sw, ow, lo, hi, np.clip(z0, lo, hi))
+    zs, qp_ok, status, _ = solve_qp(som, A, b, sw, ow, lo, hi, np.clip(z0, lo, hi), band)
     if not np.all(np.isfinite(zs)):
         return None, bool(qp_ok), status, s_, o_
     return np.clip(zs, lo, hi), bool(qp_ok), status, s_, o_
@@ -558,27 +602,32 @@ def _qp_step(som: Any, mats: Mapping[str, Any], A: np.ndarray, b: np.ndarray, x:
 def _qp_rows(S: Mapping[str, Any], K: np.ndarray, rows: np.ndarray, n_prim: int, nm: int, nx: int,
              rscale: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The QP's equality rows in z = [a, x, dq, sigma] (primary rows first, then secondary):
-    -D^T F1 a + G x - K dq (+ sigma on secondary rows) = tau + D^T P."""
+    -D^T F1 a + G x - K dq (+ sigma on secondary rows) = tau + D^T P, with no reserve on the
+    secondary rows: the knee's equilibrium (the knee solver, ``residual``) has none, so a
+    reserve there would be a lever the QP sees and the knee does not."""
     mats, D = S["mats"], S["D"]
     ns = K.shape[1]
     A = np.zeros((rows.shape[0], nx + 2 * ns))
     A[:, :nm] = -D[:, rows].T * mats["F1"][None, :]
-    A[:, nm:nx] = mats["G"][rows]
+    A[:n_prim, nm:nx] = mats["G"][rows[:n_prim]]
     A[:, nx:nx + ns] = -K[rows]
     A[n_prim:, nx + ns:] = np.diag(1.0 / rscale)
     return A, S["tau"][rows] + D[:, rows].T @ mats["P"]
 
 
 def _fd_stiffness(dm: DeformableModel, static: _Static, qs: np.ndarray, extra: np.ndarray,
-                  F: np.ndarray, T0: np.ndarray) -> np.ndarray:
-    """dT/dq_s (nc, ns) by forward secants of length ``_FD`` at fixed tensions F."""
+                  F: np.ndarray, T0: np.ndarray, tensions: Any = None) -> np.ndarray:
+    """dT/dq_s (nc, ns) by forward secants of length ``_FD``: at fixed tensions F, or, given
+    ``tensions`` (qs -> F at the current activations), with the tensions following the fibre
+    lengths (the derivative at fixed activations, the one the activation update needs)."""
     K = np.zeros((T0.shape[0], qs.shape[0]))
     for j in range(qs.shape[0]):
         xp = qs.copy()
         h = _FD if xp[j] + _FD <= dm.upper[j] else -_FD
         xp[j] += h
         tj, Dj = static.eval(xp)
-        K[:, j] = (tj + extra + Dj.T @ F - T0) / h
+        Fj = F if tensions is None else tensions(xp)
+        K[:, j] = (tj + extra + Dj.T @ Fj - T0) / h
     return K
 
 
@@ -593,13 +642,13 @@ def _settle(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, F: np.ndarray
     names = dm.som.idm.coordinates
     loads = Loads(muscle_forces=dict(zip(dm.som.muscle_names, map(float, F), strict=True)),
                   coordinate_forces={names[j]: -float(extra[j]) for j in dm.sec})
-    return solve_secondary(dm.pkg, q, loads, init=np.asarray(init, float),
-                           tol_force=st.eq_tol_force, tol_torque=st.eq_tol_torque, **kw)
+    opts = {"tol_force": st.eq_tol_force, "tol_torque": st.eq_tol_torque, **kw}
+    return solve_secondary(dm.pkg, q, loads, init=np.asarray(init, float), **opts)
 
 
 def _equilibrate_loop(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, qs: np.ndarray,
                       x: np.ndarray, state: Any, residual: Any, static: _Static,
-                      warm: bool) -> tuple:
+                      warm: bool, qdot: np.ndarray) -> tuple:
     """Activations and secondary coordinates by alternation (see module docs, 'equilibrate'):
     the secondary coordinates always in the knee solver's equilibrium under the current
     tensions, the activations by the linearised QP (secondary rows coupled through the secant
@@ -617,10 +666,25 @@ def _equilibrate_loop(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, qs:
     lo_x, hi_x = som.min_control.copy(), som.max_control.copy()
     c_start = _time.process_time()
     limit = st.frame_cpu_limit_s
-    S = state(qs)
-    F = x[:nm] * S["mats"]["F1"] + S["mats"]["P"]
-    eq = _settle(dm, q, extra, F, qs)
-    qs = np.clip(np.asarray(eq.secondary, float), dm.lower, dm.upper)
+    def tension_at(qq: np.ndarray, xx: np.ndarray) -> np.ndarray:
+        """Muscle tensions at activations xx with the secondary coordinates at qq (static)."""
+        from readysim_mj.so.inverse_dynamics import map_state
+        from readysim_mj.so.problem import frame_matrices
+
+        c = q.copy()
+        c[sec] = qq
+        qpos, qvel, _, J = map_state(som.idm, c, qdot)
+        mats = frame_matrices(som, tdata, qpos, qvel, J)
+        return xx[:nm] * mats["F1"] + mats["P"]
+
+    tdata = mujoco.MjData(som.idm.model)
+    eq_ok = False
+    if warm or not COLD_QP_FIRST:
+        S = state(qs)
+        F = x[:nm] * S["mats"]["F1"] + S["mats"]["P"]
+        eq = _settle(dm, q, extra, F, qs)
+        qs = np.clip(np.asarray(eq.secondary, float), dm.lower, dm.upper)
+        eq_ok = eq.converged
     it, cost, status = 0, float("nan"), ""
     best: tuple | None = None
     reason = f"no convergence in {st.max_outer} linearisations"
@@ -641,7 +705,8 @@ def _equilibrate_loop(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, qs:
         if best is None or key < best[0]:
             best = (key, qs, x, F, rp, rs, cost)
         mats, D = S["mats"], S["D"]
-        K = _fd_stiffness(dm, static, qs, extra, F, S["tau"] + D.T @ F)
+        K = _fd_stiffness(dm, static, qs, extra, F, S["tau"] + D.T @ F,
+                          (lambda qq, xx=x: tension_at(qq, xx)) if K_AT_ACTIVATIONS else None)
         A, b = _qp_rows(S, K, rows, prim.shape[0], nm, nx, rscale)
         zs, qp_ok, status, s_, o_ = _qp_step(som, mats, A, b, x, qs, lo_x, hi_x, dm.lower, dm.upper, trust, scale)
         if zs is None:
@@ -650,7 +715,7 @@ def _equilibrate_loop(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, qs:
         xn, dq = zs[:nx], zs[nx:nx + ns]
         da = float(np.max(np.abs(xn[:nm] - x[:nm]), initial=0.0))
         cost = float(np.sum(np.abs(s_ * xn + o_) ** st.exponent))
-        ok_now = (eq.converged and worst <= 1.0
+        ok_now = (eq_ok and worst <= 1.0
                   and float(np.max(np.abs(rp), initial=0.0)) <= st.residual_tol)
         if ok_now and qp_ok and da < st.tol_activation:  # da: the QP's full proposal
             converged, reason = True, "converged"
@@ -694,6 +759,7 @@ def _equilibrate_loop(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, qs:
                 break
             eq = _settle(dm, q, extra, F2, qn, **kw)
             qn = np.clip(np.asarray(eq.secondary, float), dm.lower, dm.upper)
+        eq_ok = eq.converged
         # the trust region on the predicted secondary step follows how well K predicted it
         pred = float(np.max(np.abs(dq * scale)))
         miss = float(np.max(np.abs((qn - qs - dq) * scale)))
@@ -713,6 +779,187 @@ def _equilibrate_loop(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, qs:
                    f"primary {np.max(np.abs(rp), initial=0.0):.3g}, QP {status})")
     return qs, x, F, rp, rs, converged, reason, it, cost
 
+
+
+def _consistent_settle(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, x: np.ndarray,
+                       init: np.ndarray, state: Any, residual: Any, tol_s: np.ndarray,
+                       **kw: Any) -> tuple[Any, np.ndarray]:
+    """The knee solver's equilibrium under the tensions of activations x, re-settled under the
+    tensions at the settled pose (the fibre lengths move with the secondary pose) up to
+    ``FORCE_PASSES`` times until the two agree. Returns (Equilibrium, secondary coordinates)."""
+    nm = len(dm.som.muscle_names)
+    F, _, _ = residual(state(init), x)
+    eq = _settle(dm, q, extra, F, init, **kw)
+    qn = np.clip(np.asarray(eq.secondary, float), dm.lower, dm.upper)
+    for _ in range(FORCE_PASSES):
+        if not eq.converged:
+            break
+        F2, _, rs2 = residual(state(qn), x)
+        if float(np.max(np.abs(rs2) / tol_s)) <= 1.0:
+            break
+        eq = _settle(dm, q, extra, F2[:nm], qn, **kw)
+        qn = np.clip(np.asarray(eq.secondary, float), dm.lower, dm.upper)
+    return eq, qn
+
+
+def _trust_loop(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, qs: np.ndarray,
+                x: np.ndarray, state: Any, residual: Any, static: _Static, warm: bool,
+                qdot: np.ndarray) -> tuple:
+    """Activations by a trust-region SQP in the reduced space of settled knees (method
+    'trust'): every iterate's secondary coordinates are the knee solver's equilibrium under
+    its tensions; each linearisation's QP (secondary rows coupled through K at fixed
+    activations) proposes an activation step inside a box trust region; the trial is settled
+    and accepted when the merit cost + MERIT_MU (sum |r_p| + sum |r_s| scaled) falls by at
+    least a tenth of the QP's predicted fall; the region doubles after a good step that
+    reached it and shrinks to a quarter of the step after a refused one. Converged when the
+    iterate is in equilibrium (knee solve converged, eq_tol_force / eq_tol_torque), the
+    primary residual within residual_tol and the QP's proposal, inside a region it does not
+    reach, changes the activations by < tol_activation.
+    Returns (qs, x, F, rp, rs, converged, reason, iterations, cost)."""
+    from readysim_mj.so.problem import _weights
+
+    som, st = dm.som, dm.som.settings
+    nm, ns = len(som.muscle_names), len(dm.sec)
+    nx = nm + len(som.reserves)
+    prim = dm.prim_rows
+    rows = np.concatenate([prim, dm.sec])
+    scale = np.where(dm.rot, _LS, 1.0)
+    rscale = np.where(dm.rot, 1.0 / _LS, 1.0)
+    tol_s = np.where(dm.rot, st.eq_tol_torque, st.eq_tol_force)
+    lo_x, hi_x = som.min_control.copy(), som.max_control.copy()
+    p = st.exponent
+    c_start, limit = _time.process_time(), st.frame_cpu_limit_s
+
+    def tension_at(qq: np.ndarray, xx: np.ndarray) -> np.ndarray:
+        F_, _, _ = residual(state(qq), xx)
+        return F_
+
+    def cost_of(S: Mapping[str, Any], xx: np.ndarray) -> float:
+        s_, o_ = _weights(som, S["mats"]["F1"], S["mats"]["P"])
+        return float(np.sum(np.abs(s_ * xx + o_) ** p))
+
+    # the QP keeps the linearised primary residuals inside half their tolerance, not at zero
+    # (an exact zero would chase the knee solve's tolerance with the activations); the
+    # secondary rows stay equalities: the secondary step is the knee's predicted response,
+    # not a free lever (a band would let it slide along the patella's soft modes)
+    band = np.concatenate([np.full(prim.shape[0], BAND_FRACTION * st.residual_tol),
+                           np.zeros(ns)])
+
+    def merit(cost: float, rp: np.ndarray, rs: np.ndarray) -> float:
+        """cost + MERIT_MU x the residuals' excess over the QP's bands (the l1 merit whose
+        model the QP minimises; inside the bands the knee solve's own tolerance would make the
+        merit noisy at the cost's scale)."""
+        ex_p = np.maximum(np.abs(rp) - BAND_FRACTION * st.residual_tol, 0.0)
+        ex_s = np.maximum(np.abs(rs) - tol_s, 0.0) * rscale
+        return cost + MERIT_MU * float(np.sum(ex_p) + np.sum(ex_s))
+
+    if not warm and COLD_QP_FIRST:  # the first activations from a QP at the start pose
+        S = state(qs)
+        F, _, _ = residual(S, x)
+        K = _fd_stiffness(dm, static, qs, extra, F, S["tau"] + S["D"].T @ F)
+        A, b = _qp_rows(S, K, rows, prim.shape[0], nm, nx, rscale)
+        zs, _, _, _, _ = _qp_step(som, S["mats"], A, b, x, qs, lo_x, hi_x, dm.lower, dm.upper,
+                                  TRUST_MAX, scale)
+        if zs is not None:
+            x = np.clip(zs[:nx], lo_x, hi_x)
+            qs = np.clip(qs + zs[nx:nx + ns], dm.lower, dm.upper)
+    tight = {"tol_force": SETTLE_TIGHT * st.eq_tol_force,
+             "tol_torque": SETTLE_TIGHT * st.eq_tol_torque}
+    eq, qs = _consistent_settle(dm, q, extra, x, qs, state, residual, tol_s,
+                                max_restarts=SETTLE_RESTARTS, **tight)
+    S = state(qs)
+    F, rp, rs = residual(S, x)
+    cost = cost_of(S, x)
+    phi = merit(cost, rp, rs)
+    delta = TRUST_A0 if warm else 1.0
+    it, status, K = 0, "", None
+    A = b = np.zeros(0)
+    converged, reason = False, f"no convergence in {st.max_outer} linearisations"
+    while it < st.max_outer:
+        if limit is not None and it > 0 and _time.process_time() - c_start > limit:
+            reason = (f"time budget: {limit:g} s CPU (SOSettings.frame_cpu_limit_s) used after "
+                      f"{it} linearisations")
+            break
+        it += 1
+        if K is None:  # a refused step keeps the iterate and its linearisation
+            K = _fd_stiffness(dm, static, qs, extra, F, S["tau"] + S["D"].T @ F,
+                              (lambda qq, xx=x: tension_at(qq, xx)) if K_AT_ACTIVATIONS else None)
+            A, b = _qp_rows(S, K, rows, prim.shape[0], nm, nx, rscale)
+            if eq.converged:  # a settled knee keeps its (in-tolerance) residual: no chase
+                b[prim.shape[0]:] -= rs
+        # the QP's full proposal (no activation trust region) decides convergence
+        zs, qp_ok, status, _, _ = _qp_step(som, S["mats"], A, b, x, qs, lo_x, hi_x, dm.lower,
+                                           dm.upper, TRUST_MAX, scale, band, STEP_WEIGHT_TRUST,
+                                           SLACK_WEIGHT_TRUST)
+        if zs is None:
+            reason = f"QP failed ({status})"
+            break
+        da_full = float(np.max(np.abs(zs[:nm] - x[:nm]), initial=0.0))
+        zs_full = zs
+        ok_now = (eq.converged and bool(np.all(np.abs(rs) <= tol_s))
+                  and float(np.max(np.abs(rp), initial=0.0)) <= st.residual_tol)
+        if ok_now and qp_ok and da_full < st.tol_activation:
+            converged, reason = True, "converged"
+            break
+        if da_full > delta:  # the step inside the trust region
+            lo_t, hi_t = lo_x.copy(), hi_x.copy()
+            lo_t[:nm] = np.maximum(lo_x[:nm], x[:nm] - delta)
+            hi_t[:nm] = np.minimum(hi_x[:nm], x[:nm] + delta)
+            zs, qp_ok, status, _, _ = _qp_step(som, S["mats"], A, b, x, qs, lo_t, hi_t,
+                                               dm.lower, dm.upper, TRUST_MAX, scale, band,
+                                               STEP_WEIGHT_TRUST, SLACK_WEIGHT_TRUST)
+            if zs is None:
+                reason = f"QP failed ({status})"
+                break
+        xn, dq = zs[:nx], zs[nx:nx + ns]
+        da = float(np.max(np.abs(xn[:nm] - x[:nm]), initial=0.0))
+        pred = phi - cost_of(S, xn)  # the QP meets its linearised rows: no residual left
+        kw = ({"max_iter": SETTLE_ITER_FAR, "max_restarts": 0} if da > SETTLE_FAR_DA
+              else {"max_restarts": SETTLE_RESTARTS})
+        kw.update(tight)
+        eq_t, qs_t = _consistent_settle(dm, q, extra, xn, np.clip(qs + dq, dm.lower, dm.upper),
+                                        state, residual, tol_s, **kw)
+        S_t = state(qs_t)
+        F_t, rp_t, rs_t = residual(S_t, xn)
+        cost_t = cost_of(S_t, xn)
+        phi_t = merit(cost_t, rp_t, rs_t)
+        rho = (phi - phi_t) / pred if pred > 0 else (1.0 if phi_t < phi else -1.0)
+        if _log.isEnabledFor(logging.DEBUG):
+            jp = int(np.argmax(np.abs(rp))) if rp.size else 0
+            jm = int(np.argmax(np.abs(zs_full[:nm] - x[:nm]))) if nm else 0
+            _log.debug("trust it %d: da_full %.3g (%s) da %.3g delta %.3g ok %s (knee %s, rs %.3g "
+                       "x tol, rp %.3g at %s -> %.3g, predicted %.3g there) merit %.6g -> %.6g "
+                       "pred %.3g rho %.3g", it,
+                       da_full, som.muscle_names[jm] if nm else "", da, delta, ok_now,
+                       eq.converged, float(np.max(np.abs(rs) / tol_s)),
+                       float(np.max(np.abs(rp), initial=0.0)),
+                       som.idm.coordinates[prim[jp]] if rp.size else "",
+                       float(np.max(np.abs(rp_t), initial=0.0)),
+                       float((A[:prim.shape[0]] @ zs - b[:prim.shape[0]])[int(np.argmax(
+                           np.abs(rp_t)))]) if rp.size else 0.0, phi, phi_t, pred, rho)
+            dz = zs[:nx] - x
+            _log.debug("   step: muscles %.3g reserves %.3g dq %.3g slack %.3g; rp_t - rp %s",
+                       float(np.max(np.abs(dz[:nm]), initial=0)),
+                       float(np.max(np.abs(dz[nm:]), initial=0)),
+                       float(np.max(np.abs(zs[nx:nx + ns] * scale))),
+                       float(np.max(np.abs(zs[nx + ns:]))),
+                       np.round((rp_t - rp)[np.argsort(-np.abs(rp_t - rp))[:3]], 4))
+        if rho > 0.1:
+            x, qs, eq, S, F, rp, rs, cost, phi = xn, qs_t, eq_t, S_t, F_t, rp_t, rs_t, cost_t, phi_t
+            K = None
+            if rho > 0.75 and da >= 0.5 * delta:
+                delta = min(1.0, 2.0 * delta)
+        else:
+            delta = 0.25 * max(da, TRUST_A_MIN)
+            if delta < TRUST_A_MIN:
+                reason = (f"stalled: the activation trust region collapsed ({delta:.2g}) at "
+                          f"activation proposal {da:.3g}")
+                break
+    if not converged and reason.startswith(("no convergence", "time budget", "stalled")):
+        reason += (f" (trust: secondary residual {np.max(np.abs(rs) / tol_s):.3g} x tol, "
+                   f"primary {np.max(np.abs(rp), initial=0.0):.3g}, knee solve "
+                   f"{'converged' if eq.converged else 'unconverged'}, QP {status})")
+    return qs, x, F, rp, rs, converged, reason, it, cost
 
 
 def _frame_result(dm: DeformableModel, x: np.ndarray, F: np.ndarray, qs: np.ndarray,

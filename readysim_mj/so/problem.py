@@ -478,12 +478,15 @@ def _weights(som: SOModel, F1: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, n
 
 
 def solve_qp(som: SOModel, A: np.ndarray, b: np.ndarray, s: np.ndarray, o: np.ndarray,
-             lo: np.ndarray, hi: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, bool, str, int]:
-    """min sum w |s z + o|^p subject to A z = b, lo <= z <= hi, from the start ``x`` (clipped
-    into the bounds): DAQP for p = 2 ('auto'/'qp'), SLSQP otherwise. Returns (z, converged,
-    status, iterations)."""
+             lo: np.ndarray, hi: np.ndarray, x: np.ndarray,
+             band: np.ndarray | None = None) -> tuple[np.ndarray, bool, str, int]:
+    """min sum w |s z + o|^p subject to A z = b (|A z - b| <= band on rows with a band > 0),
+    lo <= z <= hi, from the start ``x`` (clipped into the bounds): DAQP for p = 2
+    ('auto'/'qp'), SLSQP otherwise. Returns (z, converged, status, iterations)."""
     p = som.settings.exponent
     n = A.shape[1]
+    band = np.zeros(b.shape[0]) if band is None else np.maximum(np.asarray(band, float), 0.0)
+    banded = band > 0
     use_qp = som.settings.solver == "qp" or (som.settings.solver == "auto" and p == 2)
     iters = 0
     if use_qp:
@@ -491,9 +494,10 @@ def solve_qp(som: SOModel, A: np.ndarray, b: np.ndarray, s: np.ndarray, o: np.nd
 
         H = np.diag(2.0 * s * s + 1e-10)
         f = 2.0 * s * o
-        bu = np.concatenate([np.minimum(hi, _BIG), b])
-        bl = np.concatenate([np.maximum(lo, -_BIG), b])
-        sense = np.concatenate([np.zeros(n, np.int32), np.full(b.shape[0], 5, np.int32)])
+        bu = np.concatenate([np.minimum(hi, _BIG), b + band])
+        bl = np.concatenate([np.maximum(lo, -_BIG), b - band])
+        sense = np.concatenate([np.zeros(n, np.int32),
+                                np.where(banded, 0, 5).astype(np.int32)])
         xs, _, flag, info = daqp.solve(H, f, np.ascontiguousarray(A), bu, bl, sense,
                                        primal_start=x, iter_limit=max(som.settings.max_iter, 1000))
         x = np.asarray(xs, float)
@@ -508,11 +512,19 @@ def solve_qp(som: SOModel, A: np.ndarray, b: np.ndarray, s: np.ndarray, o: np.nd
             au = np.abs(u)
             return float(np.sum(au ** p)), p * au ** (p - 1) * np.sign(u) * s
 
+        cons = []
+        if np.any(~banded):
+            cons.append({"type": "eq", "fun": lambda z: (A @ z - b)[~banded],
+                         "jac": lambda z: A[~banded]})
+        if np.any(banded):
+            cons.append({"type": "ineq",
+                         "fun": lambda z: np.concatenate([band[banded] - (A @ z - b)[banded],
+                                                          band[banded] + (A @ z - b)[banded]]),
+                         "jac": lambda z: np.vstack([-A[banded], A[banded]])})
         res = minimize(fun, x, jac=True, method="SLSQP",
                        bounds=list(zip(np.where(np.isfinite(lo), lo, None),
                                        np.where(np.isfinite(hi), hi, None), strict=True)),
-                       constraints=[{"type": "eq", "fun": lambda z: A @ z - b,
-                                     "jac": lambda z: A}],
+                       constraints=cons,
                        options={"maxiter": som.settings.max_iter, "ftol": 1e-12})
         x = np.asarray(res.x, float)
         converged = bool(res.success)
