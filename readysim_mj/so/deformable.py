@@ -51,10 +51,12 @@ refused step after bad ones) and accepted on the l1 merit cost + ``MERIT_MU`` x 
 excess over the QP's bands (primary rows within ``BAND_FRACTION`` x residual_tol, secondary rows
 exact, the predicted secondary step weighted ``STEP_WEIGHT_TRUST`` and the slack
 ``SLACK_WEIGHT_TRUST`` so that the step is the knee's response, not a lever along the patella's
-soft modes). Measured on lenhart2015 overground_17 (4 warm-chained mid-stance frames): it never
-accepts a worse iterate but stalls at activation proposals of 0.05-0.1 where the refused steps'
-residuals miss the linear prediction by ~0.02 N m, and it costs twice the CPU of
-'equilibrate', whose loads it matches (TF within 0.1 BW); it is not the default.
+soft modes). Measured on lenhart2015 overground_17 (4 warm-chained mid-stance frames, 1.505-
+1.565 s): it never accepts a worse iterate, but all four stall (the trust region collapses)
+with the QP's full proposal still moving the activations by 0.006-0.06 (the refused steps'
+primary residuals miss the linear prediction by ~0.02 N m), at twice the CPU of 'equilibrate'
+(1 of the 4 strict, the others 'equilibrium met' at proposals 0.0018-0.0028), whose TF loads it
+matches within 0.11 BW; it is not the default.
 
 Method 'sqp' (the former default), sequential linearisation (a trust-region SQP), per
 iteration k at q_s^k:
