@@ -147,6 +147,8 @@ TRUST_A0 = 0.1  # trust: first trust region on the activation step (warm start)
 TRUST_A_MIN = 1e-4  # trust: the trust region below which a frame stops as stalled
 SETTLE_TIGHT = 0.1  # trust: knee solves to this fraction of the equilibrium tolerances (the
 #   primary residuals follow the settled pose: a looser solve makes the merit noisy)
+TWO_STARTS = True  # equilibrate/trust: a warm-started frame also runs from the cold start, the
+#   better result (converged, then feasible, then lower cost) is kept
 COLD_QP_FIRST = True  # equilibrate, cold start: the first QP before the first knee solve
 
 
@@ -504,14 +506,25 @@ def solve_frame_deformable(dm: DeformableModel, q: np.ndarray, qdot: np.ndarray,
 
     if method in ("equilibrate", "trust"):
         loop = _equilibrate_loop if method == "equilibrate" else _trust_loop
-        try:
-            out = loop(dm, q, extra, qs, x, state, residual, static, warm is not None and usable,
-                       qdot)
-            qs, x, F, rp, rs, converged, reason, it, cost = out
-        except (SolverError, ReadySimError, np.linalg.LinAlgError) as e:
-            S0 = state(qs)
-            F, rp, rs = residual(S0, x)
-            converged, reason, it, cost = False, f"{type(e).__name__}: {e}", 0, float("nan")
+
+        def attempt(qs0: np.ndarray, x0: np.ndarray, warm_: bool) -> tuple:
+            try:
+                return loop(dm, q, extra, qs0, x0, state, residual, static, warm_, qdot)
+            except (SolverError, ReadySimError, np.linalg.LinAlgError) as e:
+                F0, rp0, rs0 = residual(state(qs0), x0)
+                return (qs0, x0, F0, rp0, rs0, False, f"{type(e).__name__}: {e}", 0,
+                        float("nan"))
+
+        out = attempt(qs, x, usable)
+        if usable and TWO_STARTS:
+            # the warm start can carry a worse local optimum along the chain (measured: the
+            # quadriceps stay off through stance): the cold start competes, the better wins
+            cold_qs = np.clip(dm.cold_start.copy() if dm.cold_start is not None
+                              else q[sec].copy(), lo_s, hi_s)
+            other = attempt(cold_qs, np.clip(np.zeros(nx), lo_x, hi_x), False)
+            if _start_rank(other) < _start_rank(out):
+                out = other
+        qs, x, F, rp, rs, converged, reason, it, cost = out
         static.eval(qs)
         report = static.report()
         return _frame_result(dm, x, F, qs, report, rp, rs, converged, reason, it,
@@ -574,6 +587,14 @@ def solve_frame_deformable(dm: DeformableModel, q: np.ndarray, qdot: np.ndarray,
     report = static.report()
     return _frame_result(dm, x, F, qs, report, rp, rs, converged, reason, it,
                          _time.perf_counter() - t0, _time.process_time() - c0, cost)
+
+
+def _start_rank(out: tuple) -> tuple[int, float]:
+    """Order of two starts' results (qs, x, F, rp, rs, converged, reason, it, cost): converged
+    first, then feasible ('equilibrium met'), then the rest; within a class the lower cost."""
+    converged, reason, cost = out[5], str(out[6]), float(out[8])
+    cls = 0 if converged else (1 if reason.startswith(FEASIBLE_PREFIX) else 2)
+    return cls, cost if np.isfinite(cost) else np.inf
 
 
 def _qp_step(som: Any, mats: Mapping[str, Any], A: np.ndarray, b: np.ndarray, x: np.ndarray,
