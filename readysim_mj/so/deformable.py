@@ -39,6 +39,11 @@ at the current activations (``K_AT_ACTIVATIONS``: the derivative the activation 
 the 'sqp' method keeps the tensions fixed), and a cold-started frame takes its first
 activations from a QP at its start pose before the first knee solve (``COLD_QP_FIRST``: a knee
 solve under passive tensions alone leaves the unloaded patella on its soft modes and stalls).
+A warm-started frame also runs from the cold start (``TWO_STARTS``) and keeps the better result
+(converged before feasible before the rest, then the lower cost): the warm chain can carry a
+worse local optimum along the stance (measured on lenhart2015 overground_17 at 1.505 s: both
+starts converged, cost 8473.5 warm with the quadriceps off and PF 0.014 BW, 8217.9 cold with
+PF 0.377 BW), at up to twice the CPU per frame (``frame_cpu_limit_s`` applies to each start).
 No method puts a reserve on a secondary row (``_qp_rows``): the knee solver has none there, so
 a reserve the QP could use on the patella's coordinates held the patella instead of the
 quadriceps (measured on lenhart2015 overground_17: stance PF load 0.03 BW before, 0.16-0.41
