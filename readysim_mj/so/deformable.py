@@ -45,9 +45,10 @@ worse local optimum along the stance (measured on lenhart2015 overground_17 at 1
 starts converged, cost 8473.5 warm with the quadriceps off and PF 0.014 BW, 8217.9 cold with
 PF 0.377 BW), at up to twice the CPU per frame (``frame_cpu_limit_s`` applies to each start).
 No method puts a reserve on a secondary row (``_qp_rows``): the knee solver has none there, so
-a reserve the QP could use on the patella's coordinates held the patella instead of the
-quadriceps (measured on lenhart2015 overground_17: stance PF load 0.03 BW before, 0.16-0.41
-BW mid-stance after).
+the QP's predictions leant on reserves the knee never applied (measured on lenhart2015
+overground_17, 34 stance frames, with the two changes above: primary residual max 78.7 ->
+0.072 N m, secondary residual max 1.22 -> 0.098, no frame left infeasible; 7.95 -> 3.07 s CPU
+per frame, median).
 
 Method 'trust': a trust-region SQP in the reduced space of settled knees: every iterate is a
 knee equilibrium (solved to ``SETTLE_TIGHT`` of the tolerances, re-settled under its own
