@@ -269,3 +269,23 @@ def test_frame_cpu_budget_stops_a_frame_and_says_so() -> None:
         assert not bool(b["converged"])
         assert "time budget" in str(b["status"]) or str(b["status"]).startswith("equilibrium met")
     assert replace(SOSettings(), frame_cpu_limit_s=None).frame_cpu_limit_s is None
+
+
+def test_two_starts_keeps_the_better_result(monkeypatch: pytest.MonkeyPatch) -> None:
+    """With TWO_STARTS a warm-started frame also runs from the cold start and keeps the better
+    of the two (converged before unconverged, then the lower cost): never worse than warm."""
+    import readysim_mj.so.deformable as deformable
+
+    pkg = _slider_pendulum()
+    kin = _kin(3)
+    idr = inverse_dynamics(pkg, kin)
+    dm = deformable_model(pkg, None, SOSettings(mode="deformable"))
+    first = solve_frame_deformable(dm, kin.q[1], kin.qdot[1], idr.generalized_forces[1])
+    args = (dm, kin.q[2], kin.qdot[2], idr.generalized_forces[2], first)
+    monkeypatch.setattr(deformable, "TWO_STARTS", False)
+    warm = solve_frame_deformable(*args)
+    monkeypatch.setattr(deformable, "TWO_STARTS", True)
+    both = solve_frame_deformable(*args)
+    assert bool(warm["converged"]) and bool(both["converged"]), (warm["status"], both["status"])
+    assert float(both["cost"]) <= float(warm["cost"]) + 1e-9
+    np.testing.assert_allclose(both["muscle_force"], warm["muscle_force"], rtol=0.05, atol=1.0)

@@ -39,11 +39,15 @@ at the current activations (``K_AT_ACTIVATIONS``: the derivative the activation 
 the 'sqp' method keeps the tensions fixed), and a cold-started frame takes its first
 activations from a QP at its start pose before the first knee solve (``COLD_QP_FIRST``: a knee
 solve under passive tensions alone leaves the unloaded patella on its soft modes and stalls).
-A warm-started frame also runs from the cold start (``TWO_STARTS``) and keeps the better result
-(converged before feasible before the rest, then the lower cost): the warm chain can carry a
-worse local optimum along the stance (measured on lenhart2015 overground_17 at 1.505 s: both
-starts converged, cost 8473.5 warm with the quadriceps off and PF 0.014 BW, 8217.9 cold with
-PF 0.377 BW), at up to twice the CPU per frame (``frame_cpu_limit_s`` applies to each start).
+The warm chain can carry a worse local optimum along the stance (measured on lenhart2015
+overground_17 at 1.505 s: both starts converge strictly, cost 8473.5 warm with the quadriceps
+off and PF 0.014 BW, 8217.9 cold with PF 0.377 BW). With ``TWO_STARTS`` a warm-started frame
+also runs from the cold start and keeps the better result (converged before feasible before
+the rest, then the lower cost; ``frame_cpu_limit_s`` applies to each start). Measured over the
+34 stance frames (2 workers): the chain moves to the quadriceps-on basin (PF 0.3-1.0 BW from
+1.365 s) but converges strictly on 7 of 34 frames instead of 14, at 17.3 s CPU per frame
+(median) instead of 3.07 s; off by default until the activation fixed point converges in that
+basin.
 No method puts a reserve on a secondary row (``_qp_rows``): the knee solver has none there, so
 the QP's predictions leant on reserves the knee never applied (measured on lenhart2015
 overground_17, 34 stance frames, with the two changes above: primary residual max 78.7 ->
@@ -153,8 +157,8 @@ TRUST_A0 = 0.1  # trust: first trust region on the activation step (warm start)
 TRUST_A_MIN = 1e-4  # trust: the trust region below which a frame stops as stalled
 SETTLE_TIGHT = 0.1  # trust: knee solves to this fraction of the equilibrium tolerances (the
 #   primary residuals follow the settled pose: a looser solve makes the merit noisy)
-TWO_STARTS = True  # equilibrate/trust: a warm-started frame also runs from the cold start, the
-#   better result (converged, then feasible, then lower cost) is kept
+TWO_STARTS = False  # equilibrate/trust: a warm-started frame also runs from the cold start, the
+#   better result (converged, then feasible, then lower cost) is kept (off: see module docs)
 COLD_QP_FIRST = True  # equilibrate, cold start: the first QP before the first knee solve
 
 
