@@ -289,3 +289,23 @@ def test_two_starts_keeps_the_better_result(monkeypatch: pytest.MonkeyPatch) -> 
     assert bool(warm["converged"]) and bool(both["converged"]), (warm["status"], both["status"])
     assert float(both["cost"]) <= float(warm["cost"]) + 1e-9
     np.testing.assert_allclose(both["muscle_force"], warm["muscle_force"], rtol=0.05, atol=1.0)
+
+
+@pytest.mark.parametrize("solver,p", [("qp", 2.0), ("slsqp", 2.0), ("slsqp", 3.0)])
+def test_solve_qp_band_relaxes_rows_to_their_band(solver: str, p: float) -> None:
+    """min sum z^p with z1 + z2 = 1 inside a band of 0.2 meets the row at its lower edge
+    (z = 0.4, 0.4), the exact row (no band) at z = 0.5, 0.5: for DAQP and SLSQP alike."""
+    from types import SimpleNamespace
+
+    from readysim_mj.so.problem import solve_qp
+
+    som = SimpleNamespace(settings=SOSettings(exponent=p, solver=solver))
+    A, b = np.array([[1.0, 1.0]]), np.array([1.0])
+    s, o = np.ones(2), np.zeros(2)
+    lo, hi = np.zeros(2), np.ones(2)
+    z, ok, _, _ = solve_qp(som, A, b, s, o, lo, hi, np.zeros(2), np.array([0.2]))
+    assert ok
+    np.testing.assert_allclose(z, [0.4, 0.4], atol=1e-5)
+    z, ok, _, _ = solve_qp(som, A, b, s, o, lo, hi, np.zeros(2))
+    assert ok
+    np.testing.assert_allclose(z, [0.5, 0.5], atol=1e-5)
