@@ -136,21 +136,10 @@ def test_bad_options_are_model_errors():
 
 
 def test_package_stores_and_reads_back_the_passive_curve(tmp_path):
-    from readysim_mj.mjcf.package import load_package, write_package
+    from readysim_mj.mjcf.package import load_package
+    from tests.test_muscles_fit import _tiny_package
 
-    spec = mujoco.MjSpec.from_string(_XML)
-    meta = {
-        "name": "tiny",
-        "coordinates": [{"name": "slide", "role": "primary", "motion_type": "rotational",
-                         "range": [-0.05, 0.05], "default": 0.0, "locked": False}],
-        "joints": [{"joint": "slide", "coordinate": "slide"}],
-        "muscles": [{"name": "m", "tendon": "m", "actuator": "m",
-                     "type": "Millard2012EquilibriumMuscle", "max_isometric_force": 500.0,
-                     "optimal_fiber_length": 0.08, "tendon_slack_length": 0.12,
-                     "pennation_angle_at_optimal": 0.0, "max_contraction_velocity": 10.0,
-                     "curves": {}, "params": {"ignore_tendon_compliance": True}}],
-    }
-    write_package(spec, meta, tmp_path / "pkg", {})
+    _tiny_package(tmp_path, _XML)
     res = F.fit_package(tmp_path / "pkg", quick=True)
     f = res.fit("m")
     assert res.verify_max_err < 1e-12  # mj_forward with the separate biasprm

@@ -102,10 +102,11 @@ def test_params_roundtrip_and_prm_layout():
     np.testing.assert_allclose(p.prm, [0.4, 1.6, 900.0, 200.0, 0.4, 1.7, 8.0, 1.2, 1.4])
 
 
-def _tiny_package(tmp_path):
+def _tiny_package(tmp_path, xml: str = _XML):
+    """A one-muscle package (``xml`` its MJCF) written to tmp_path / 'pkg' and loaded."""
     from readysim_mj.mjcf.package import load_package, write_package
 
-    spec = mujoco.MjSpec.from_string(_XML)
+    spec = mujoco.MjSpec.from_string(xml)
     meta = {
         "name": "tiny",
         "coordinates": [{"name": "slide", "role": "primary", "motion_type": "rotational",

@@ -514,12 +514,23 @@ def solve_frame_deformable(dm: DeformableModel, q: np.ndarray, qdot: np.ndarray,
     def merit(rp: np.ndarray, rs: np.ndarray) -> float:
         return float(np.sum(rp ** 2) + np.sum((rs * rscale) ** 2))
 
+    tdata = mujoco.MjData(idm.model)
+
+    def tensions(qs_: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """Muscle tensions at activations z[:M] with the secondary coordinates at qs_ (the
+        muscle geometry only, no contact: what K's tension term needs)."""
+        c = q.copy()
+        c[sec] = qs_
+        qpos, qvel, _, J = map_state(idm, c, qdot)
+        mats = frame_matrices(som, tdata, qpos, qvel, J)
+        return z[:nm] * mats["F1"] + mats["P"]
+
     if method in ("equilibrate", "trust"):
         loop = _equilibrate_loop if method == "equilibrate" else _trust_loop
 
         def attempt(qs0: np.ndarray, x0: np.ndarray, warm_: bool) -> tuple:
             try:
-                return loop(dm, q, extra, qs0, x0, state, residual, static, warm_, qdot)
+                return loop(dm, q, extra, qs0, x0, state, residual, static, warm_, tensions)
             except (SolverError, ReadySimError, np.linalg.LinAlgError) as e:
                 F0, rp0, rs0 = residual(state(qs0), x0)
                 return (qs0, x0, F0, rp0, rs0, False, f"{type(e).__name__}: {e}", 0,
@@ -681,7 +692,7 @@ def _settle(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, F: np.ndarray
 
 def _equilibrate_loop(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, qs: np.ndarray,
                       x: np.ndarray, state: Any, residual: Any, static: _Static,
-                      warm: bool, qdot: np.ndarray) -> tuple:
+                      warm: bool, tensions: Any) -> tuple:
     """Activations and secondary coordinates by alternation (see module docs, 'equilibrate'):
     the secondary coordinates always in the knee solver's equilibrium under the current
     tensions, the activations by the linearised QP (secondary rows coupled through the secant
@@ -699,18 +710,6 @@ def _equilibrate_loop(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, qs:
     lo_x, hi_x = som.min_control.copy(), som.max_control.copy()
     c_start = _time.process_time()
     limit = st.frame_cpu_limit_s
-    def tension_at(qq: np.ndarray, xx: np.ndarray) -> np.ndarray:
-        """Muscle tensions at activations xx with the secondary coordinates at qq (static)."""
-        from readysim_mj.so.inverse_dynamics import map_state
-        from readysim_mj.so.problem import frame_matrices
-
-        c = q.copy()
-        c[sec] = qq
-        qpos, qvel, _, J = map_state(som.idm, c, qdot)
-        mats = frame_matrices(som, tdata, qpos, qvel, J)
-        return xx[:nm] * mats["F1"] + mats["P"]
-
-    tdata = mujoco.MjData(som.idm.model)
     eq_ok = False
     if warm or not COLD_QP_FIRST:
         S = state(qs)
@@ -739,7 +738,7 @@ def _equilibrate_loop(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, qs:
             best = (key, qs, x, F, rp, rs, cost)
         mats, D = S["mats"], S["D"]
         K = _fd_stiffness(dm, static, qs, extra, F, S["tau"] + D.T @ F,
-                          (lambda qq, xx=x: tension_at(qq, xx)) if K_AT_ACTIVATIONS else None)
+                          (lambda qq, xx=x: tensions(qq, xx)) if K_AT_ACTIVATIONS else None)
         A, b = _qp_rows(S, K, rows, prim.shape[0], nm, nx, rscale)
         zs, qp_ok, status, s_, o_ = _qp_step(som, mats, A, b, x, qs, lo_x, hi_x, dm.lower, dm.upper, trust, scale)
         if zs is None:
@@ -781,17 +780,7 @@ def _equilibrate_loop(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, qs:
             eq2 = _settle(dm, q, extra, Fn, qs, **kw)
             if eq2.residual_norm < eq.residual_norm:
                 eq = eq2
-        qn = np.clip(np.asarray(eq.secondary, float), dm.lower, dm.upper)
-        # the tensions at fixed activations depend on the secondary pose (fibre lengths):
-        # re-settle under the tensions at the settled pose until the two agree
-        for _ in range(FORCE_PASSES):
-            if not eq.converged:
-                break
-            F2, _, rs2 = residual(state(qn), x)
-            if float(np.max(np.abs(rs2) / tol_s)) <= 1.0:
-                break
-            eq = _settle(dm, q, extra, F2, qn, **kw)
-            qn = np.clip(np.asarray(eq.secondary, float), dm.lower, dm.upper)
+        eq, qn = _force_passes(dm, q, extra, x, eq, state, residual, tol_s, **kw)
         eq_ok = eq.converged
         # the trust region on the predicted secondary step follows how well K predicted it
         pred = float(np.max(np.abs(dq * scale)))
@@ -820,9 +809,17 @@ def _consistent_settle(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, x:
     """The knee solver's equilibrium under the tensions of activations x, re-settled under the
     tensions at the settled pose (the fibre lengths move with the secondary pose) up to
     ``FORCE_PASSES`` times until the two agree. Returns (Equilibrium, secondary coordinates)."""
-    nm = len(dm.som.muscle_names)
     F, _, _ = residual(state(init), x)
-    eq = _settle(dm, q, extra, F, init, **kw)
+    return _force_passes(dm, q, extra, x, _settle(dm, q, extra, F, init, **kw), state, residual,
+                         tol_s, **kw)
+
+
+def _force_passes(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, x: np.ndarray, eq: Any,
+                  state: Any, residual: Any, tol_s: np.ndarray,
+                  **kw: Any) -> tuple[Any, np.ndarray]:
+    """The tensions at fixed activations x depend on the secondary pose (fibre lengths):
+    re-settle a converged knee solve ``eq`` under the tensions at its pose until the two agree,
+    up to ``FORCE_PASSES`` times. Returns (Equilibrium, secondary coordinates)."""
     qn = np.clip(np.asarray(eq.secondary, float), dm.lower, dm.upper)
     for _ in range(FORCE_PASSES):
         if not eq.converged:
@@ -830,14 +827,14 @@ def _consistent_settle(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, x:
         F2, _, rs2 = residual(state(qn), x)
         if float(np.max(np.abs(rs2) / tol_s)) <= 1.0:
             break
-        eq = _settle(dm, q, extra, F2[:nm], qn, **kw)
+        eq = _settle(dm, q, extra, F2, qn, **kw)
         qn = np.clip(np.asarray(eq.secondary, float), dm.lower, dm.upper)
     return eq, qn
 
 
 def _trust_loop(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, qs: np.ndarray,
                 x: np.ndarray, state: Any, residual: Any, static: _Static, warm: bool,
-                qdot: np.ndarray) -> tuple:
+                tensions: Any) -> tuple:
     """Activations by a trust-region SQP in the reduced space of settled knees (method
     'trust'): every iterate's secondary coordinates are the knee solver's equilibrium under
     its tensions; each linearisation's QP (secondary rows coupled through K at fixed
@@ -862,10 +859,6 @@ def _trust_loop(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, qs: np.nd
     lo_x, hi_x = som.min_control.copy(), som.max_control.copy()
     p = st.exponent
     c_start, limit = _time.process_time(), st.frame_cpu_limit_s
-
-    def tension_at(qq: np.ndarray, xx: np.ndarray) -> np.ndarray:
-        F_, _, _ = residual(state(qq), xx)
-        return F_
 
     def cost_of(S: Mapping[str, Any], xx: np.ndarray) -> float:
         s_, o_ = _weights(som, S["mats"]["F1"], S["mats"]["P"])
@@ -916,7 +909,7 @@ def _trust_loop(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, qs: np.nd
         it += 1
         if K is None:  # a refused step keeps the iterate and its linearisation
             K = _fd_stiffness(dm, static, qs, extra, F, S["tau"] + S["D"].T @ F,
-                              (lambda qq, xx=x: tension_at(qq, xx)) if K_AT_ACTIVATIONS else None)
+                              (lambda qq, xx=x: tensions(qq, xx)) if K_AT_ACTIVATIONS else None)
             A, b = _qp_rows(S, K, rows, prim.shape[0], nm, nx, rscale)
             if eq.converged:  # a settled knee keeps its (in-tolerance) residual: no chase
                 b[prim.shape[0]:] -= rs
