@@ -219,3 +219,47 @@ def test_table_effects_and_switches_in_diagnose():
     assert fits["fixed_shape"].params.size == 0 and fits["fixed_shape"].shrink > 0
     assert diag.selected is not None and set(diag.selected.effects) >= {"offset"}
     assert diag.selected.shrink > 0.9
+
+
+def test_cartilage_effect_scales_both_contact_laws(pkg):
+    from readysim_mj.gap.twins import synthetic_trial
+
+    t, q, loads, _, _ = synthetic_trial(pkg, frames_per_cycle=6)
+    inp = make_inputs(pkg, t, None, loads)
+    ref0 = pkg.model.pair_solref.copy()
+    out = get_effect("cartilage_stiffness").apply(inp, np.array([-0.6]))
+    assert np.array_equal(pkg.model.pair_solref, ref0) and "ef_modulus_scale" not in pkg.meta["contact"]
+    assert np.allclose(out.model.pair_solref[:, 0], ref0[:, 0] * np.sqrt(0.4))
+    assert out.meta["contact"]["ef_modulus_scale"] == pytest.approx(0.4)
+    assert get_effect("cartilage_stiffness").ef_truth and not get_effect("ligament_stiffness").ef_truth
+
+
+def test_default_knee_on_the_elastic_foundation_agrees_with_its_soft_contact(pkg):
+    """The built-in model's primitive pairs on their elastic foundation settle where MuJoCo's
+    soft contact does (the layers match it at 1 mm), and a softer layer moves the knee as the
+    soft contact with the secant-stiffness change sqrt(1 + s) does, not as (1 + s)."""
+    import copy
+
+    import readysim_mj.mjcf.default_model as dm
+
+    m, cmap = pkg.model, pkg.coordinate_map()
+    contact = pkg.meta["contact"]
+    load = dm.standard_load()
+    sec = [cmap.index(s) for s in dm.SECONDARY]
+    q = np.array(cmap.defaults)
+    q[cmap.index("knee_flex_r")] = 0.8
+    mj = dm.settle(m, cmap, q, load)
+    ef = dm.settle(m, cmap, mj.q, load, contact="ef", contact_meta=contact)
+    assert mj.converged and ef.converged
+    trans = np.array([cmap.coordinates[i] in ("knee_tx_r", "knee_ty_r", "knee_tz_r", "pf_tx_r", "pf_ty_r",
+                                              "pf_tz_r") for i in sec])
+    diff = np.abs(ef.q[sec] - mj.q[sec])
+    assert np.all(diff[trans] < 0.5e-3) and np.all(diff[~trans] < np.deg2rad(0.5)), diff
+    soft = dm.settle(m, cmap, ef.q, load, contact="ef", contact_meta={**contact, "ef_modulus_scale": 0.4})
+    ms, ml = copy.deepcopy(m), copy.deepcopy(m)
+    ms.pair_solref[:, 0] *= np.sqrt(0.4)
+    ml.pair_solref[:, 0] *= 0.4
+    d_ef = soft.q[sec] - ef.q[sec]
+    d_sqrt = dm.settle(ms, cmap, mj.q, load).q[sec] - mj.q[sec]
+    d_lin = dm.settle(ml, cmap, mj.q, load).q[sec] - mj.q[sec]
+    assert np.linalg.norm(d_ef - d_sqrt) < 0.5 * np.linalg.norm(d_ef - d_lin)

@@ -116,6 +116,36 @@ def test_diagnosis_ranks_knee_deformability_first(pkg):
     assert row["param_rel_err"] < 0.25
 
 
+def test_cartilage_twin_truth_is_the_elastic_foundation(pkg, tmp_path):
+    from readysim_mj.gap import load_twin, save_twin
+
+    twin = make_twin(pkg, parse_effect_spec(["cartilage_stiffness=-0.6"]), seed=2, frames_per_cycle=4)
+    ct = twin.meta["contact_truth"]
+    assert "elastic foundation" in ct["law"] and ct["ef_modulus_scale"] == pytest.approx(0.4)
+    assert "MuJoCo" in ct["baseline"]
+    # the diagnosis's baseline balances MuJoCo's contact and carries no scaled layer
+    assert "contact_law" not in twin.inputs.extra
+    assert "ef_modulus_scale" not in twin.inputs.meta["contact"]
+    back = load_twin(save_twin(twin, tmp_path / "twin", specs=["cartilage_stiffness=-0.6"]))
+    assert back.meta["contact_truth"]["ef_modulus_scale"] == pytest.approx(0.4)
+    # effects that are not contact keep MuJoCo's contact in the truth
+    assert "contact_truth" not in make_twin(pkg, parse_effect_spec(["cop_offset=0.01"]), seed=2,
+                                            frames_per_cycle=4).meta
+
+
+@pytest.mark.slow
+def test_cartilage_twin_against_the_knee_candidates(pkg):
+    twin = make_twin(pkg, parse_effect_spec(["cartilage_stiffness=-0.6"]), seed=17)
+    diag = diagnose(twin.inputs, twin.measurement, twin.train, twin.test,
+                    ["knee_deformability", "ligament_stiffness", "cartilage_stiffness",
+                     "soft_tissue_artefact", "marker_misplacement"])
+    row = score_twin(twin, diag)
+    # the elastic-foundation truth is not the baseline's soft contact: part of the gap is the
+    # law's shape (F ~ d^2 vs F ~ d), which no candidate removes (shrink 0.39 measured)
+    assert row["top1"] and row["localized"] and row["shrink"] > 0.25
+    assert row["param_rel_err"] < 0.35
+
+
 @pytest.mark.slow
 def test_knee_twin_against_the_knee_candidates(pkg):
     twin = make_twin(pkg, parse_effect_spec(["knee_deformability=0.5"]), seed=11,

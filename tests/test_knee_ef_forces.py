@@ -313,3 +313,89 @@ def test_cached_ef_contact_matches_at_random_poses():
     assert hits > 1000
     with pytest.raises(ModelError, match="ray cache"):
         ef.ef_contact(tgt, cst, T, index=idx, side_limit=0.00025, cache=ef.ray_cache(tgt, idx))
+
+
+def _primitive_package(kind: str) -> ModelPackage:
+    """A sphere of radius R pressed by the tendon spring onto a box face (kind 'box') or onto a
+    second sphere of radius R (kind 'sphere'): primitive geoms, no contact meshes."""
+    spec = mujoco.MjSpec()
+    spec.compiler.degree = False
+    spec.option.gravity = [0.0, 0.0, 0.0]
+    w = spec.worldbody
+    w.add_site(name="anchor", pos=[0.0, 0.0, -1.0])
+    base = w.add_body(name="base", pos=[0, 0, 0])
+    if kind == "box":
+        base.add_geom(name="base_g", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.015, 0.012, 0.002],
+                      pos=[0, 0, -0.002], contype=0, conaffinity=0, mass=1.0)
+    else:
+        base.add_geom(name="base_g", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[R, 0, 0],
+                      pos=[0, 0, -R], contype=0, conaffinity=0, mass=1.0)
+    cap = w.add_body(name="cap", pos=[0, 0, 0])
+    cap.add_joint(name="x", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[1, 0, 0], range=[-0.05, 0.05])
+    cap.add_joint(name="z", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[0, 0, 1], range=[-0.01, 0.05])
+    cap.add_geom(name="cap_g", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[R, 0, 0], pos=[0, 0, R],
+                 contype=0, conaffinity=0, mass=0.5)
+    cap.add_site(name="centre")
+    t = spec.add_tendon(name="spring")
+    t.wrap_site("centre")
+    t.wrap_site("anchor")
+    t.stiffness = [K_T, 0.0, 0.0]
+    t.springlength = [L0, L0]
+    model = spec.compile()
+    meta = {
+        "coordinates": [
+            {"name": n, "joint": n, "motion_type": "translational", "range": r, "default": 0.0,
+             "role": "secondary"} for n, r in (("x", [-0.05, 0.05]), ("z", [-0.01, 0.05]))
+        ],
+        "joints": [{"joint": n, "coordinate": n, "function": None} for n in ("x", "z")],
+        "contact": {"pairs": [{"name": "c", "geoms": ["cap_g", "base_g"],
+                               "normal_stiffness_n_per_m": 2.0e5}]},
+    }
+    return ModelPackage(path=None, model=model, spec=spec, meta=meta)
+
+
+@pytest.mark.parametrize("kind", ["box", "sphere"])
+def test_primitive_pair_elastic_foundation_matches_its_closed_form(kind):
+    from readysim_mj.knee.ef_forces import (PRIMITIVE_LAYER_THICKNESS, PRIMITIVE_POISSON,
+                                            PRIMITIVE_REFERENCE_DEPTH, primitive_layer)
+
+    pkg = _primitive_package(kind)
+    pair = pkg.meta["contact"]["pairs"][0]
+    r_eff = R if kind == "box" else R / 2
+    e_mod = primitive_layer(pkg.model, pair)
+    k_over_h = float(layer_modulus(e_mod, PRIMITIVE_POISSON)) / (2 * PRIMITIVE_LAYER_THICKNESS)
+    # the layer is chosen so that pi R (K / H) d_ref^2 = K_n d_ref
+    assert np.pi * r_eff * k_over_h * PRIMITIVE_REFERENCE_DEPTH == pytest.approx(2.0e5, rel=1e-9)
+    # MuJoCo's contact is not what the solver balances here: "auto" keeps it, "ef" replaces it
+    e = solve_secondary(pkg, None, init={"x": 0.0003, "z": 0.0}, contact="ef")
+    assert e.converged and e.contact_model == "ef", e.reason
+    delta = -e.coordinate("z")
+    spring = K_T * (1.0 - delta - L0)
+    assert e.contacts["c"].magnitude == pytest.approx(spring, abs=0.2)
+    assert delta == pytest.approx(np.sqrt(spring / (np.pi * r_eff * k_over_h)), rel=0.03)
+    assert abs(e.coordinate("x")) < 1e-4
+    # a stiffer layer (meta['contact']['ef_modulus_scale']) presses in less: d ~ (F / K)^(1/2)
+    stiff = ModelPackage(path=None, model=pkg.model, spec=pkg.spec,
+                         meta={**pkg.meta, "contact": {**pkg.meta["contact"], "ef_modulus_scale": 4.0}})
+    e4 = solve_secondary(stiff, None, init={"x": 0.0003, "z": 0.0}, contact="ef")
+    assert e4.converged
+    spring4 = K_T * (1.0 + e4.coordinate("z") - L0)
+    # (the shallower contact, radius ~3 mm, spans few of the icospheres' ~1.1 mm facets)
+    assert -e4.coordinate("z") == pytest.approx(np.sqrt(spring4 / (4 * np.pi * r_eff * k_over_h)),
+                                                rel=0.03 if kind == "box" else 0.05)
+
+
+def test_primitive_pair_errors_are_clear():
+    from readysim_mj.knee.ef_forces import ef_contacts
+
+    pkg = _primitive_package("box")
+    no_k = {"pairs": [{"name": "c", "geoms": ["cap_g", "base_g"]}]}
+    with pytest.raises(ModelError, match="normal_stiffness_n_per_m"):
+        ef_contacts(pkg.model, no_k, primitives=True)
+    with pytest.raises(ModelError, match="not in the model"):
+        ef_contacts(pkg.model, {"pairs": [{"name": "c", "geoms": ["cap_g", "nope"],
+                                           "normal_stiffness_n_per_m": 1e5}]}, primitives=True)
+    with pytest.raises(ModelError, match="ef_modulus_scale"):
+        ef_contacts(pkg.model, {**pkg.meta["contact"], "ef_modulus_scale": -1}, primitives=True)
+    # without primitives=True (the solver's "auto"), primitive pairs keep MuJoCo's contact
+    assert ef_contacts(pkg.model, pkg.meta["contact"]) is None

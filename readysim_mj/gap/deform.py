@@ -6,9 +6,11 @@ under its own loads, primary coordinates held at the frame's pose:
 
     r(q_s) = 0  (ligaments + cartilage contact + muscle tensions F_i + plate loads + gravity)
 
-with :func:`readysim_mj.knee.equilibrium.solve_secondary` (``contact='auto'``: the elastic
-foundation where every contact pair names two meshes, else MuJoCo's soft contact of the
-model's pairs; on the built-in model, primitive geoms: MuJoCo contact). Quasi-static: the
+with :func:`readysim_mj.knee.equilibrium.solve_secondary` (the run's
+:func:`~readysim_mj.gap.pipeline.contact_law`, by default ``'auto'``: the elastic foundation
+where every contact pair names two meshes, else MuJoCo's soft contact of the model's pairs;
+on the built-in model, primitive geoms: MuJoCo contact; ``'ef'`` in a twin's truth whose
+withheld effects include a contact effect). Quasi-static: the
 segments' inertial loads are left out. Frames are settled in time order, each warm-started
 from the previous one; with ``step`` > 1 every step-th frame (and the last) is settled and the
 offsets in between are a cubic spline in time. The result is the offset
@@ -28,6 +30,7 @@ import mujoco
 import numpy as np
 
 from readysim_mj.errors import ModelError, SolverError
+from readysim_mj.gap.pipeline import contact_law
 
 __all__ = ["KneeSettle", "settle_frames", "can_settle", "SETTLE_STEP"]
 
@@ -61,7 +64,7 @@ class KneeSettle:
     cpu_s: float
 
     def summary(self) -> dict[str, Any]:
-        return {"solver": "readysim_mj.knee.equilibrium.solve_secondary (contact='auto')",
+        return {"solver": "readysim_mj.knee.equilibrium.solve_secondary",
                 "contact_model": self.contact_model, "contact_note": self.contact_note,
                 "secondary": list(self.secondary), "frames_settled": int(self.frames.size),
                 "frames_converged": int(self.converged.sum()),
@@ -114,7 +117,8 @@ def _key(inp: Any, q: np.ndarray, force: np.ndarray, step: int) -> str:
                 m.body_mass, m.site_pos, np.asarray(q), np.asarray(force), inp.loads.force,
                 inp.loads.point, inp.cop_offset):
         h.update(np.ascontiguousarray(arr, float).tobytes())
-    h.update(repr((step, inp.hill.names, TOL_FORCE, TOL_TORQUE)).encode())
+    h.update(repr((step, inp.hill.names, TOL_FORCE, TOL_TORQUE, contact_law(inp),
+                   (inp.meta.get("contact") or {}).get("ef_modulus_scale", 1.0))).encode())
     return h.hexdigest()
 
 
@@ -162,7 +166,7 @@ def settle_frames(inp: Any, q: np.ndarray, muscle_force: np.ndarray,
         for init in ((prev, None) if prev is not None else (None,)):
             try:
                 e = solve_secondary(view, q[i], loads, init=init, tol_force=TOL_FORCE,
-                                    tol_torque=TOL_TORQUE, max_iter=60)
+                                    tol_torque=TOL_TORQUE, max_iter=60, contact=contact_law(inp))
             except SolverError:
                 continue
             if best is None or e.residual_norm < best.residual_norm:

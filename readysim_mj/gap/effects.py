@@ -50,6 +50,7 @@ class Effect:
     magnitude: Callable[[float], np.ndarray]
     requires: tuple[str, ...] = ()
     available: Callable[[RunInputs], bool] = lambda inp: True
+    ef_truth: bool = False  # a contact effect: a twin's truth balances the elastic foundation
 
     @property
     def off(self) -> np.ndarray:
@@ -337,16 +338,23 @@ register_effect(Effect(
 def _cartilage(inp: RunInputs, p: np.ndarray) -> RunInputs:
     p = _check(p, 1, "cartilage_stiffness")
     m = _model_copy(inp)
-    m.pair_solref[:, 0] *= 1.0 + p[0]
-    return inp.replace(model=m)
+    # MuJoCo's linear soft contact: the secant stiffness of a curved surface on the layer at
+    # a given load, sqrt(1 + s) (F = pi R (K/H) d^2: d ~ (F / K)^(1/2))
+    m.pair_solref[:, 0] *= np.sqrt(1.0 + p[0])
+    contact = dict(inp.meta.get("contact") or {})
+    contact["ef_modulus_scale"] = float(contact.get("ef_modulus_scale", 1.0)) * (1.0 + p[0])
+    return inp.replace(model=m, meta={**inp.meta, "contact": contact})
 
 
 register_effect(Effect(
     "cartilage_stiffness", "cartilage_stiffness",
-    "Cartilage contact stiffness off by (1 + s): deeper or shallower overlap under load, "
-    "hence different secondary knee kinematics.",
+    "Cartilage layer modulus off by (1 + s): deeper or shallower overlap under load, hence "
+    "different secondary knee kinematics. The elastic foundation's moduli are scaled by "
+    "(1 + s) (meta['contact']['ef_modulus_scale']); MuJoCo's linear soft contact by the "
+    "equivalent secant stiffness sqrt(1 + s) (a curved surface on a thin layer carries "
+    "F ~ K d^2, so at a given load d ~ K^(-1/2)).",
     (Param("scale", -0.7, 2.0, 0.0, "-"),), ("kinematics:*", "marker:*"), "knee", _cartilage,
-    lambda m: np.array([m]), available=_has_knee))
+    lambda m: np.array([m]), available=_has_knee, ef_truth=True))
 
 
 def _deform(inp: RunInputs, p: np.ndarray) -> RunInputs:

@@ -151,29 +151,40 @@ def make_inputs(pkg: Any, time: np.ndarray, markers: np.ndarray | None, loads: A
 # ------------------------------------------------------------------------------ knee table
 
 
-def _table_key(model: Any, load: Any) -> str:
+def contact_law(inp: RunInputs) -> str:
+    """The knee solver's contact law of a run: ``extra['contact_law']`` ("auto" by default:
+    MuJoCo's contact of primitive pairs, the elastic foundation of contact meshes; "ef": the
+    elastic foundation everywhere, as a twin's truth uses it for a withheld contact effect)."""
+    return str(inp.extra.get("contact_law", "auto"))
+
+
+def _table_key(model: Any, load: Any, law: str = "auto", contact: Any = None) -> str:
     h = hashlib.sha1()
     for arr in (model.tendon_stiffnesspoly, model.tendon_lengthspring, model.pair_solref,
                 model.pair_solimp, model.body_mass):
         h.update(np.ascontiguousarray(arr).tobytes())
     h.update(repr(load).encode())
+    h.update(repr((law, (contact or {}).get("ef_modulus_scale", 1.0))).encode())
     return h.hexdigest()
 
 
 def knee_table(inp: RunInputs) -> np.ndarray:
     """Settled coordinates (len(KNEE_GRID), nc) on the knee-flexion grid (cached per model
-    stiffness and load). Models without the built-in settle keep their default coordinates."""
+    stiffness, load and contact law). Models without the built-in settle keep their default
+    coordinates."""
     from readysim_mj.mjcf.default_model import SECONDARY, settle_path
 
     cmap = inp.cmap
-    key = _table_key(inp.model, inp.knee_load)
+    law = contact_law(inp)
+    key = _table_key(inp.model, inp.knee_load, law, inp.meta.get("contact"))
     if key in _TABLE_CACHE:
         return _TABLE_CACHE[key].copy()
     if not all(s in cmap.coordinates for s in SECONDARY) or inp.model.npair == 0:
         tab = np.tile(cmap.defaults, (len(KNEE_GRID), 1))
         tab[:, cmap.index("knee_flex_r")] = KNEE_GRID
     else:
-        tab = np.array(settle_path(inp.model, cmap, KNEE_GRID, inp.knee_load))
+        tab = np.array(settle_path(inp.model, cmap, KNEE_GRID, inp.knee_load, contact=law,
+                                   contact_meta=inp.meta.get("contact")))
     _TABLE_CACHE[key] = tab
     return tab.copy()
 

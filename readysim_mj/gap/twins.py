@@ -14,6 +14,12 @@ ligaments and contact (:mod:`readysim_mj.gap.deform`: ``solve_secondary`` with
 of primitive geoms on the built-in model; ``Twin.meta['knee_settle']`` says which), while the
 baseline prescribes them by splines of flexion; the truth settles every frame (the diagnosis's
 effect every ``SETTLE_STEP``-th frame, splined in time), at the true poses.
+Contact effects (``Effect.ef_truth``, e.g. cartilage stiffness): the truth's knee (its knee
+table, and its per-frame settling when deformability is withheld too) balances the elastic
+foundation (``contact_law='ef'``: on the built-in model's primitive pairs their triangulated
+faces, :func:`readysim_mj.knee.ef_forces.primitive_layer`), not MuJoCo's soft contact that
+the diagnosis's baseline uses, so the truth is not the diagnosis's own code path;
+``Twin.meta['contact_truth']`` says so.
 """
 
 from __future__ import annotations
@@ -159,6 +165,9 @@ def make_twin(pkg, effects: Mapping[str, np.ndarray], noise: NoiseSpec | None = 
     truth_inp = truth_inp.replace(loads=meas_loads)
     if "knee_deformable_share" in truth_inp.extra:  # the truth settles every frame
         truth_inp = truth_inp.replace(extra={**truth_inp.extra, "knee_settle_step": 1})
+    ef_truth = any(get_effect(e).ef_truth for e in effects)
+    if ef_truth:  # a contact effect: the truth's knee balances the elastic foundation
+        truth_inp = truth_inp.replace(extra={**truth_inp.extra, "contact_law": "ef"})
     out = run_pipeline(truth_inp, q_known=q)
     ch = {}
     for g, cs in out.channels.items():
@@ -176,6 +185,12 @@ def make_twin(pkg, effects: Mapping[str, np.ndarray], noise: NoiseSpec | None = 
     xyz = ch["marker"].values.reshape(len(t), -1, 3)
     base = make_inputs(pkg, t, xyz, meas_loads, base_true.marker_names)
     meta: dict[str, Any] = {}
+    if ef_truth:
+        meta["contact_truth"] = {
+            "law": "elastic foundation (readysim_mj.knee.ef_forces; primitive pairs: their "
+                   "triangulated faces on two linear layers, ef_forces.primitive_layer)",
+            "ef_modulus_scale": float((truth_inp.meta.get("contact") or {}).get("ef_modulus_scale", 1.0)),
+            "baseline": "MuJoCo's soft contact of the model's pairs"}
     if out.knee_settle is not None:
         meta["knee_settle"] = {**out.knee_settle.summary(), "truth": "secondary knee DOFs settled "
                                "per frame by ligaments and contact", "baseline": "secondary knee "

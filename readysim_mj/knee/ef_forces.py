@@ -51,7 +51,8 @@ BAND_SLACK = 0.0005  # m: allowance of the probe-time planes (see _band)
 PROBE_RECORDS = 4  # probes kept: a solver's line search returns to poses it probed before
 _STIFF_STEP = 1e-7  # coordinate units (m, rad): frozen-plane finite differences
 
-__all__ = ["EFPair", "EFContacts", "ef_contacts", "ef_generalized", "ef_stiffness", "PROBE_DISTANCE"]
+__all__ = ["EFPair", "EFContacts", "ef_contacts", "ef_generalized", "ef_stiffness", "PROBE_DISTANCE",
+           "primitive_layer", "primitive_surface", "modulus_scale"]
 
 
 @dataclass
@@ -115,12 +116,150 @@ def _mesh(mesh_meta: Mapping[str, Any]) -> tuple[ef.EFMesh, ef.TriangleIndex]:
     return hit
 
 
-def ef_contacts(model, contact_meta: Mapping[str, Any]) -> EFContacts | None:
+# ------------------------------------------------------------ primitive-geom pairs
+
+PRIMITIVE_LAYER_THICKNESS = 0.002  # m per layer (two layers in series: 4 mm of cartilage)
+PRIMITIVE_POISSON = 0.45
+PRIMITIVE_REFERENCE_DEPTH = 0.001  # m: the overlap at which the layer matches the pair's stiffness
+PRIMITIVE_SPACING = 0.00075  # m: edge length of the box-face grid
+PRIMITIVE_SPHERE_SUBDIVISIONS = 5  # icosphere: 20480 triangles (edge ~0.8 mm at r = 22 mm)
+_PRIMS: dict[tuple, tuple[ef.EFMesh, ef.TriangleIndex]] = {}
+
+
+def _geom_radius(model, gid: int) -> float:
+    """Curvature radius of a primitive's articular face: a sphere's radius, inf for a box."""
+    t = int(model.geom_type[gid])
+    if t == int(mujoco.mjtGeom.mjGEOM_SPHERE):
+        return float(model.geom_size[gid, 0])
+    if t == int(mujoco.mjtGeom.mjGEOM_BOX):
+        return np.inf
+    name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, gid)
+    raise ModelError(f"contact geom {name!r}: the elastic foundation of a primitive pair takes "
+                     f"spheres and boxes (a box's +z face), found geom type {t}")
+
+
+def primitive_layer(model, pair: Mapping[str, Any]) -> float:
+    """Elastic modulus E [Pa] of the two equal layers (each PRIMITIVE_LAYER_THICKNESS,
+    Poisson PRIMITIVE_POISSON) on a primitive pair whose elastic-foundation force at the
+    reference overlap d_ref matches the pair's linear normal stiffness K_n
+    (``pair['normal_stiffness_n_per_m']``, the stiffness the pair's soft contact was set to).
+
+    A rigid sphere of radius R (or two of radii R1, R2: R = R1 R2 / (R1 + R2)) on a thin
+    linear layer of aggregate modulus K and total thickness H carries F = pi R (K / H) d^2
+    at overlap d (pressure K d(r) / H, d(r) = d - r^2 / (2 R)), so K = K_n H / (pi R d_ref):
+    the two laws agree at d_ref, the foundation is softer below it and stiffer above."""
+    try:
+        kn = float(pair["normal_stiffness_n_per_m"])
+    except (KeyError, TypeError, ValueError):
+        raise ModelError(f"contact pair {pair.get('name')!r}: the elastic foundation of a primitive "
+                         "pair needs its 'normal_stiffness_n_per_m'") from None
+    d_ref = float(pair.get("reference_depth_m", PRIMITIVE_REFERENCE_DEPTH))
+    ids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, str(g)) for g in pair["geoms"]]
+    curv = sum(1.0 / _geom_radius(model, g) for g in ids)
+    if not curv > 0:
+        raise ModelError(f"contact pair {pair.get('name')!r}: two flat faces have no elastic "
+                         "foundation closed form (one geom must be a sphere)")
+    k = kn * 2.0 * PRIMITIVE_LAYER_THICKNESS * curv / (np.pi * d_ref)
+    nu = PRIMITIVE_POISSON
+    return float(k * (1 + nu) * (1 - 2 * nu) / (1 - nu))
+
+
+def primitive_surface(model, gid: int, modulus: float) -> tuple[ef.EFMesh, ef.TriangleIndex]:
+    """A triangulated articular face of a primitive geom in its body frame (a sphere: an
+    icosphere; a box: its +z face as a PRIMITIVE_SPACING grid), normals out of the articular
+    side, layer PRIMITIVE_LAYER_THICKNESS thick of modulus ``modulus`` (cached)."""
+    import trimesh
+
+    size = tuple(float(x) for x in model.geom_size[gid])
+    key = (int(model.geom_type[gid]), size, tuple(model.geom_pos[gid]), tuple(model.geom_quat[gid]),
+           float(modulus))
+    hit = _PRIMS.get(key)
+    if hit is not None:
+        return hit
+    name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, gid) or f"geom{gid}"
+    if np.isfinite(_geom_radius(model, gid)):
+        s = trimesh.creation.icosphere(subdivisions=PRIMITIVE_SPHERE_SUBDIVISIONS, radius=size[0])
+        v, f = np.asarray(s.vertices), np.asarray(s.faces)
+    else:
+        nx = max(2, int(np.ceil(2 * size[0] / PRIMITIVE_SPACING)) + 1)
+        ny = max(2, int(np.ceil(2 * size[1] / PRIMITIVE_SPACING)) + 1)
+        gx, gy = np.meshgrid(np.linspace(-size[0], size[0], nx), np.linspace(-size[1], size[1], ny),
+                             indexing="ij")
+        v = np.column_stack([gx.ravel(), gy.ravel(), np.full(gx.size, size[2])])
+        i, j = np.meshgrid(np.arange(nx - 1), np.arange(ny - 1), indexing="ij")
+        a = (i * ny + j).ravel()
+        b, c, dd = a + ny, a + ny + 1, a + 1
+        f = np.concatenate([np.column_stack([a, b, c]), np.column_stack([a, c, dd])])  # +z normals
+    R = np.zeros(9)
+    mujoco.mju_quat2Mat(R, model.geom_quat[gid])
+    v = v @ R.reshape(3, 3).T + model.geom_pos[gid]
+    m = ef.make_ef_mesh(v, f, name, thickness=PRIMITIVE_LAYER_THICKNESS, elastic_modulus=modulus,
+                        poissons_ratio=PRIMITIVE_POISSON)
+    hit = (m, ef.target_index(m))
+    if len(_PRIMS) > 32:
+        _PRIMS.clear()
+    _PRIMS[key] = hit
+    return hit
+
+
+def _primitive_pairs(model, pairs: Sequence[Mapping[str, Any]], scale: float) -> list[EFPair]:
+    out = []
+    for p in pairs:
+        name = str(p.get("name", "?"))
+        geoms = p.get("geoms")
+        if not isinstance(geoms, (list, tuple)) or len(geoms) != 2:
+            raise ModelError(f"contact pair {name!r}: expected 'geoms' [target geom, casting geom]")
+        ids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, str(g)) for g in geoms]
+        for g, i in zip(geoms, ids, strict=True):
+            if i < 0:
+                raise ModelError(f"contact pair {name!r}: geom {g!r} is not in the model")
+        e = primitive_layer(model, p) * scale
+        tgt, tidx = primitive_surface(model, ids[0], e)
+        cst, _ = primitive_surface(model, ids[1], e)
+        cb = int(model.geom_bodyid[ids[1]])
+        out.append(EFPair(
+            name=name, target=tgt, casting=cst, index=tidx, target_body=int(model.geom_bodyid[ids[0]]),
+            casting_body=cb,
+            casting_body_name=mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, cb) or "",
+            formulation="linear", lumped=False, min_proximity=0.0, max_proximity=0.01,
+            reach=float(np.max(np.linalg.norm(cst.centres, axis=1))),
+            hint=np.full(len(cst.faces), -1, np.int64), cache=ef.ray_cache(cst, tidx)))
+    return out
+
+
+def _scaled(mesh: ef.EFMesh, scale: float) -> ef.EFMesh:
+    import dataclasses
+
+    return mesh if scale == 1.0 else dataclasses.replace(mesh, elastic_modulus=mesh.elastic_modulus * scale)
+
+
+def modulus_scale(contact_meta: Mapping[str, Any]) -> float:
+    """``meta['contact']['ef_modulus_scale']`` (default 1): a factor on every layer's modulus."""
+    s = contact_meta.get("ef_modulus_scale", 1.0)
+    try:
+        s = float(s)
+    except (TypeError, ValueError):
+        s = float("nan")
+    if not s > 0:
+        raise ModelError(f"meta['contact']['ef_modulus_scale'] must be a number > 0, found {s!r}")
+    return s
+
+
+def ef_contacts(model, contact_meta: Mapping[str, Any], primitives: bool = False) -> EFContacts | None:
     """The elastic-foundation pairs of ``meta['contact']``, or None when a pair names no
     contact meshes (primitive-geom pairs: MuJoCo's contact is already smooth there) or a
-    mesh file cannot be read (the reason is raised by ``contact="ef"`` callers)."""
+    mesh file cannot be read (the reason is raised by ``contact="ef"`` callers).
+
+    primitives: pairs of primitive geoms ('geoms': [target, casting], spheres and boxes, as
+    on the built-in model) get an elastic foundation too: their faces triangulated
+    (:func:`primitive_surface`), two linear layers whose modulus matches the pair's soft
+    contact at the reference overlap (:func:`primitive_layer`). Every layer's modulus is
+    multiplied by :func:`modulus_scale`."""
     pairs = list(contact_meta.get("pairs", []) or [])
     meshes = {m["name"]: m for m in contact_meta.get("meshes", []) or []}
+    scale = modulus_scale(contact_meta)
+    if primitives and pairs and all("geoms" in p and "target" not in p for p in pairs):
+        return EFContacts(_primitive_pairs(model, pairs, scale))
     if not pairs or not all("target" in p and "casting" in p for p in pairs):
         return None
     out = []
@@ -132,6 +271,7 @@ def ef_contacts(model, contact_meta: Mapping[str, Any]) -> EFContacts | None:
                                  f"meta['contact']['meshes'] ({sorted(meshes)})")
         tgt, tidx = _mesh(meshes[p["target"]])
         cst, _ = _mesh(meshes[p["casting"]])
+        tgt, cst = _scaled(tgt, scale), _scaled(cst, scale)
         name = str(p.get("name", f"{p['casting']}_on_{p['target']}"))
         out.append(EFPair(
             name=name, target=tgt, casting=cst, index=tidx,

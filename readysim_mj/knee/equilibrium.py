@@ -582,7 +582,7 @@ def _context(pkg, contact: str = "auto") -> _Context:
     from readysim_mj.knee.ef_forces import ef_contacts, try_ef_contacts
 
     cmeta = meta.get("contact", {}) or {}
-    efc, why = (ef_contacts(pkg.model, cmeta), "") if contact == "ef" else \
+    efc, why = (ef_contacts(pkg.model, cmeta, primitives=True), "") if contact == "ef" else \
         (try_ef_contacts(pkg.model, cmeta) if contact == "auto" else (None, "contact='mujoco'"))
     if contact == "ef" and efc is None:
         raise ModelError("contact='ef' needs contact pairs that name two contact meshes "
@@ -1078,7 +1078,9 @@ def solve_secondary(
     stalled. A stalled solve restarts up to ``max_restarts`` times from the best point
     perturbed by ``restart_scale`` [m; rad x LENGTH_SCALE] (seeded: deterministic).
     contact: the cartilage contact law the residual balances: "ef" the elastic foundation
-    of the contact meshes (smooth, see :mod:`readysim_mj.knee.ef_forces`), "mujoco"
+    of the contact meshes (smooth, see :mod:`readysim_mj.knee.ef_forces`; on pairs of
+    primitive geoms, their triangulated faces on layers matched to the pairs' stiffness:
+    ``ef_forces.primitive_layer``), "mujoco"
     MuJoCo's soft contact of the model's pairs, "auto" (default) "ef" where every pair
     names two readable contact meshes, else "mujoco" (primitive geoms: already smooth).
     Returns ``converged=False`` with a reason when it does not converge; raises

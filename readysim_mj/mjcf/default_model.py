@@ -58,6 +58,7 @@ SECONDARY = (
 CONTACT_SOLIMP = (0.95, 0.95, 0.001, 0.5, 2.0)  # constant impedance d = 0.95
 CONTACT_DEPTH_AT_BW = 0.001  # m of overlap per compartment at half a body weight
 PLATEAU_THICKNESS = 0.005  # m, box depth below the fitted plateau plane
+EF_PATH_STEP = 0.1  # rad: longest knee-flexion step of settle_path with the elastic foundation
 REFERENCE_KNEE_FLEX = 0.5  # rad (~30 deg): where the loaded knee settles from the default pose
 SWEEP_KNEE = tuple(round(0.1 * i, 1) for i in range(22))  # rad, knee flexion grid 0..2.1 of the sweep
 
@@ -588,10 +589,13 @@ def _loads(load: KneeLoad):
     return Loads(external=ext, muscle_forces=dict(load.tendon_forces), gravity=False)
 
 
-def _view(model, cmap):
-    from readysim_mj.knee.equilibrium import model_view
+def _view(model, cmap, contact_meta=None):
+    from readysim_mj.knee.equilibrium import ModelView, model_view
 
-    return model_view(model, cmap, SECONDARY)
+    v = model_view(model, cmap, SECONDARY)
+    if contact_meta is None:
+        return v
+    return ModelView(model=v.model, cmap=v.cmap, meta={**v.meta, "contact": contact_meta})
 
 
 def _external(model, data, load: KneeLoad) -> np.ndarray:
@@ -627,39 +631,47 @@ def _residual(model, data, cmap, q, sec, load: KneeLoad) -> np.ndarray:
 
 
 def settle(
-    model, cmap, q0, load: KneeLoad | None = None, tol: float = 1e-2, max_iter: int = 80
+    model, cmap, q0, load: KneeLoad | None = None, tol: float = 1e-2, max_iter: int = 80,
+    contact: str = "auto", contact_meta=None,
 ) -> SettleResult:
     """Solve for the secondary coordinates where ligament, contact and external forces balance.
 
     Gravity off, zero velocity and acceleration, primary coordinates held at ``q0``: the
     project's equilibrium solver (:func:`readysim_mj.knee.equilibrium.solve_secondary`) on
     the SECONDARY coordinates, started from ``q0``'s. ``tol`` in N (translations) and N m
-    (rotations); residual: max |r| over the secondary coordinates.
+    (rotations); residual: max |r| over the secondary coordinates. contact: the solver's
+    contact law ("auto": MuJoCo's soft contact of the primitive pairs; "ef": their elastic
+    foundation, which needs ``contact_meta``, the package's meta['contact']).
     """
     from readysim_mj.errors import SolverError
     from readysim_mj.knee.equilibrium import solve_secondary
 
     q0 = np.array(q0, float)
     try:
-        e = solve_secondary(_view(model, cmap), q0, _loads(load or KneeLoad()), init=None,
-                            tol_force=tol, tol_torque=tol, max_iter=max_iter)
+        e = solve_secondary(_view(model, cmap, contact_meta), q0, _loads(load or KneeLoad()), init=None,
+                            tol_force=tol, tol_torque=tol, max_iter=max_iter, contact=contact)
     except SolverError:  # the loads pull the joint apart: no equilibrium in the ranges
         return SettleResult(q=q0, residual=float("inf"), iterations=0, converged=False)
     res = float(np.max(np.abs(e.residual)))
     return SettleResult(q=e.coordinates.copy(), residual=res, iterations=e.iterations, converged=e.converged)
 
 
-def settle_path(model, cmap, flexions, load: KneeLoad | None = None, q_start=None) -> list[np.ndarray]:
+def settle_path(model, cmap, flexions, load: KneeLoad | None = None, q_start=None,
+                contact: str = "auto", contact_meta=None) -> list[np.ndarray]:
     """Settled coordinates at each knee flexion of ``flexions`` (rad), by continuation.
 
     Starts at REFERENCE_KNEE_FLEX from ``q_start`` (default: the model's defaults) and walks
     up and down through the sorted flexions, each settle warm-started from its neighbour.
-    Returns the coordinate vectors in the order of ``flexions``.
+    Returns the coordinate vectors in the order of ``flexions``. contact, contact_meta: as
+    in :func:`settle`; with contact="ef" the walk takes steps of at most EF_PATH_STEP (the
+    elastic foundation sees overlaps up to its proximity range only, 10 mm: a long step's
+    warm start can lie deeper and find no contact).
     """
     ki = cmap.index("knee_flex_r")
     q0 = np.array(cmap.defaults if q_start is None else q_start, float)
     q0[ki] = REFERENCE_KNEE_FLEX
-    ref = settle(model, cmap, q0, load).q
+    kw = {"contact": contact, "contact_meta": contact_meta}
+    ref = settle(model, cmap, q0, load, **kw).q
     order = sorted(set(float(f) for f in flexions))
     out: dict[float, np.ndarray] = {}
     for direction in (1, -1):
@@ -667,11 +679,29 @@ def settle_path(model, cmap, flexions, load: KneeLoad | None = None, q_start=Non
         seq = [f for f in order if f >= REFERENCE_KNEE_FLEX] if direction > 0 else \
             [f for f in reversed(order) if f < REFERENCE_KNEE_FLEX]
         for f in seq:
-            q = q.copy()
-            q[ki] = f
-            q = settle(model, cmap, q, load).q
+            if contact == "ef":  # intermediate flexions, not kept
+                n_sub = int(np.ceil(abs(f - q[ki]) / EF_PATH_STEP - 1e-9))
+                for g in np.linspace(q[ki], f, n_sub + 1)[1:]:
+                    q = _ef_step(model, cmap, q, float(g), load, kw)
+            else:
+                q = q.copy()
+                q[ki] = f
+                q = settle(model, cmap, q, load, **kw).q
             out[f] = q
     return [out[float(f)] for f in flexions]
+
+
+def _ef_step(model, cmap, q, flex: float, load, kw, depth: int = 0) -> np.ndarray:
+    """Settle at knee flexion ``flex`` warm-started from ``q``; a solve that does not converge
+    is redone through the half-way flexion (up to 3 halvings), else its last state is kept."""
+    ki = cmap.index("knee_flex_r")
+    qn = q.copy()
+    qn[ki] = flex
+    r = settle(model, cmap, qn, load, **kw)
+    if r.converged or depth >= 3:
+        return r.q
+    mid = _ef_step(model, cmap, q, 0.5 * (q[ki] + flex), load, kw, depth + 1)
+    return _ef_step(model, cmap, mid, flex, load, kw, depth + 1)
 
 
 def _sweep_lengths(model, cmap) -> dict[str, list[float]]:
