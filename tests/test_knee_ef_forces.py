@@ -356,8 +356,12 @@ def _primitive_package(kind: str) -> ModelPackage:
 
 @pytest.mark.parametrize("kind", ["box", "sphere"])
 def test_primitive_pair_elastic_foundation_matches_its_closed_form(kind):
-    from readysim_mj.knee.ef_forces import (PRIMITIVE_LAYER_THICKNESS, PRIMITIVE_POISSON,
-                                            PRIMITIVE_REFERENCE_DEPTH, primitive_layer)
+    from readysim_mj.knee.ef_forces import (
+        PRIMITIVE_LAYER_THICKNESS,
+        PRIMITIVE_POISSON,
+        PRIMITIVE_REFERENCE_DEPTH,
+        primitive_layer,
+    )
 
     pkg = _primitive_package(kind)
     pair = pkg.meta["contact"]["pairs"][0]
