@@ -45,6 +45,9 @@ def run_twin_suite(suite: Sequence[tuple[str, Sequence[str]]], seed: int = 7,
         diag = diagnose(twin.inputs, twin.measurement, twin.train, twin.test, effect_names,
                         workers=workers)
         row = {"twin": label, **score_twin(twin, diag)}
+        ct = twin.meta.get("contact_truth")
+        if ct:
+            row["truth_contact"] = f"elastic foundation, layer modulus x {ct['ef_modulus_scale']:.3g}"
         ks = twin.meta.get("knee_settle")
         if ks:
             row["truth_knee"] = (f"settled {ks['frames_settled']} frames ({ks['frames_converged']} to "
@@ -88,7 +91,12 @@ def check_gap_twins(ctx: CheckContext) -> CheckResult:
         + ["knee_deformable twin: truth settles the secondary knee DOFs per frame by ligaments and "
            "contact (knee.equilibrium.solve_secondary, contact='auto': MuJoCo contact of the built-in "
            "model's primitive geoms, no contact meshes); the baseline prescribes them by splines of "
-           "flexion"] * (not ctx.quick),
+           "flexion"] * (not ctx.quick)
+        + ["contact-effect twins (truth_contact): the truth's knee balances the elastic foundation "
+           "of the primitive pairs (knee.ef_forces.primitive_layer: triangulated faces, two linear "
+           "layers matching the soft contact at 1 mm), the baseline MuJoCo's soft contact; part of "
+           "their gap is the two laws' shape (F ~ d^2 vs F ~ d), which no candidate removes"]
+        * any(r.get("truth_contact") for r in rows),
         tables={"twins": [{k: (round(r[k], 4) if isinstance(r.get(k), float) else r.get(k)) for k in keys}
                           for r in rows]},
     )
