@@ -138,6 +138,19 @@ def _geom_radius(model, gid: int) -> float:
                      f"spheres and boxes (a box's +z face), found geom type {t}")
 
 
+def _pair_geoms(model, pair: Mapping[str, Any]) -> list[int]:
+    """[target, casting] geom ids of a primitive pair ('geoms': two geom names)."""
+    name = str(pair.get("name", "?"))
+    geoms = pair.get("geoms")
+    if not isinstance(geoms, (list, tuple)) or len(geoms) != 2:
+        raise ModelError(f"contact pair {name!r}: expected 'geoms' [target geom, casting geom]")
+    ids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, str(g)) for g in geoms]
+    for g, i in zip(geoms, ids, strict=True):
+        if i < 0:
+            raise ModelError(f"contact pair {name!r}: geom {g!r} is not in the model")
+    return ids
+
+
 def primitive_layer(model, pair: Mapping[str, Any]) -> float:
     """Elastic modulus E [Pa] of the two equal layers (each PRIMITIVE_LAYER_THICKNESS,
     Poisson PRIMITIVE_POISSON) on a primitive pair whose elastic-foundation force at the
@@ -154,7 +167,7 @@ def primitive_layer(model, pair: Mapping[str, Any]) -> float:
         raise ModelError(f"contact pair {pair.get('name')!r}: the elastic foundation of a primitive "
                          "pair needs its 'normal_stiffness_n_per_m'") from None
     d_ref = float(pair.get("reference_depth_m", PRIMITIVE_REFERENCE_DEPTH))
-    ids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, str(g)) for g in pair["geoms"]]
+    ids = _pair_geoms(model, pair)
     curv = sum(1.0 / _geom_radius(model, g) for g in ids)
     if not curv > 0:
         raise ModelError(f"contact pair {pair.get('name')!r}: two flat faces have no elastic "
@@ -206,13 +219,7 @@ def _primitive_pairs(model, pairs: Sequence[Mapping[str, Any]], scale: float) ->
     out = []
     for p in pairs:
         name = str(p.get("name", "?"))
-        geoms = p.get("geoms")
-        if not isinstance(geoms, (list, tuple)) or len(geoms) != 2:
-            raise ModelError(f"contact pair {name!r}: expected 'geoms' [target geom, casting geom]")
-        ids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, str(g)) for g in geoms]
-        for g, i in zip(geoms, ids, strict=True):
-            if i < 0:
-                raise ModelError(f"contact pair {name!r}: geom {g!r} is not in the model")
+        ids = _pair_geoms(model, p)
         e = primitive_layer(model, p) * scale
         tgt, tidx = primitive_surface(model, ids[0], e)
         cst, _ = primitive_surface(model, ids[1], e)
