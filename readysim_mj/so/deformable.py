@@ -48,6 +48,16 @@ the rest, then the lower cost; ``frame_cpu_limit_s`` applies to each start). Mea
 1.365 s) but converges strictly on 7 of 34 frames instead of 14, at 17.3 s CPU per frame
 (median) instead of 3.07 s; off by default until the activation fixed point converges in that
 basin.
+Why frames stay "equilibrium met" (measured on lenhart2015 overground_17 with the QP's cost
+printed per linearisation): at 1.325 and 1.345 s the cost holds within 1e-7 relative over ten
+linearisations while the proposals keep moving activations by 0.004-0.009 (a flat optimum); an
+optimality stop (relative cost change < 1e-4) there converges 1.325-1.365 s in 2-6
+linearisations but onto the quadriceps-on side (1.365 s: TF 3.52 BW, PF 0.56 BW, cost 13468.6 vs
+the warm chain's 1.72 / 0.004 BW at 13641.9), i.e. the near-flat directions carry the PF load,
+so the activation test is kept: the frame's loads are not yet determined there. A bound of 1 mm
+on the predicted secondary step with 30 feasible linearisations instead of 10 converges 13 of 34
+frames (not 14), two of them lose the equilibrium (1.905, 1.925 s), 7.7 s CPU per frame: not
+adopted.
 No method puts a reserve on a secondary row (``_qp_rows``): the knee solver has none there, so
 the QP's predictions leant on reserves the knee never applied (measured on lenhart2015
 overground_17, 34 stance frames, with the two changes above: primary residual max 78.7 ->
