@@ -52,9 +52,10 @@ Why frames stay "equilibrium met" (measured on lenhart2015 overground_17 with th
 printed per linearisation): at 1.325 and 1.345 s the cost holds within 1e-7 relative over ten
 linearisations while the proposals keep moving activations by 0.004-0.009 (a flat optimum); an
 optimality stop (relative cost change < 1e-4) there converges 1.325-1.365 s in 2-6
-linearisations but onto the quadriceps-on side (1.365 s: TF 3.52 BW, PF 0.56 BW, cost 13468.6 vs
-the activation test's unsettled best 1.74 / 0.008 BW at 13641.9), i.e. the near-flat directions carry the PF load,
-so the activation test is kept: the frame's loads are not yet determined there. A bound of 1 mm
+linearisations but onto the quadriceps-on side (1.365 s: TF 3.52 BW, PF 0.56 BW, cost
+13468.6 vs the activation test's unsettled best 1.74 / 0.008 BW at 13641.9), i.e. the
+near-flat directions carry the PF load, so the activation test is kept: the frame's loads are
+not yet determined there. A bound of 1 mm
 on the predicted secondary step with 30 feasible linearisations instead of 10 converges 13 of 34
 frames (not 14), two of them lose the equilibrium (1.905, 1.925 s), 7.7 s CPU per frame: not
 adopted.
