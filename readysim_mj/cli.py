@@ -366,6 +366,9 @@ def _gap_twin_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--kin-mm", type=float, default=0.5, help="knee translation noise sd (mm)")
     p.add_argument("--force-pct", type=float, default=5.0, help="torque/activation noise (%% of RMS)")
     p.add_argument("--frames-per-cycle", type=int, default=40)
+    p.add_argument("--truth-contact", choices=("ef", "model"), default="ef",
+                   help="knee contact law of the truth for ligament/cartilage/deformability effects: "
+                        "the elastic foundation (default) or the model's own")
     p.add_argument("--diagnose", action="store_true", help="also diagnose it into OUT/diagnosis")
     p.add_argument("-o", "--out", required=True, help="twin folder to write")
 

@@ -231,7 +231,8 @@ def test_cartilage_effect_scales_both_contact_laws(pkg):
     assert np.array_equal(pkg.model.pair_solref, ref0) and "ef_modulus_scale" not in pkg.meta["contact"]
     assert np.allclose(out.model.pair_solref[:, 0], ref0[:, 0] * np.sqrt(0.4))
     assert out.meta["contact"]["ef_modulus_scale"] == pytest.approx(0.4)
-    assert get_effect("cartilage_stiffness").ef_truth and not get_effect("ligament_stiffness").ef_truth
+    assert get_effect("cartilage_stiffness").ef_truth and get_effect("ligament_stiffness").ef_truth
+    assert not get_effect("cop_offset").ef_truth and not get_effect("muscle_strength").ef_truth
 
 
 def test_default_knee_on_the_elastic_foundation_agrees_with_its_soft_contact(pkg):

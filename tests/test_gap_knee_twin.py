@@ -91,11 +91,14 @@ def test_settle_frames_offsets_and_share(small):
 def test_knee_twin_records_how_its_truth_was_made(pkg, tmp_path):
     from readysim_mj.gap import load_twin, save_twin
 
-    twin = make_twin(pkg, parse_effect_spec(["knee_deformability=0.4"]), seed=1, frames_per_cycle=6)
+    twin = make_twin(pkg, parse_effect_spec(["knee_deformability=0.4"]), seed=1, frames_per_cycle=4)
     ks = twin.meta["knee_settle"]
     back = load_twin(save_twin(twin, tmp_path / "twin", specs=["knee_deformability=0.4"]))
-    assert back.meta["knee_settle"]["contact_model"] == "mujoco"
-    assert ks["contact_model"] == "mujoco" and ks["frames_settled"] == 12
+    # the truth's knee balances the elastic foundation, the baseline MuJoCo's soft contact
+    assert back.meta["knee_settle"]["contact_model"] == "ef"
+    assert ks["contact_model"] == "ef" and ks["frames_settled"] == 8
+    assert "elastic foundation" in twin.meta["contact_truth"]["law"]
+    assert "contact_law" not in twin.inputs.extra
     assert "spline" in ks["baseline"] and "solve_secondary" in ks["solver"]
     assert np.allclose(twin.truth["knee_deformability"], [0.4])
     # the baseline inputs the diagnosis gets carry no deformable knee: the truth does not leak
@@ -104,8 +107,10 @@ def test_knee_twin_records_how_its_truth_was_made(pkg, tmp_path):
 
 
 def test_diagnosis_ranks_knee_deformability_first(pkg):
+    # the model's own contact in the truth: the effect alone, on a short twin
     twin = make_twin(pkg, parse_effect_spec(["knee_deformability=0.5"]), seed=11,
-                     frames_per_cycle=16)
+                     frames_per_cycle=16, truth_contact="model")
+    assert "contact_truth" not in twin.meta
     diag = diagnose(twin.inputs, twin.measurement, twin.train, twin.test,
                     ["knee_deformability", "soft_tissue_artefact", "cop_offset"])
     assert diag.ranking[0].effects == ("knee_deformability",)
@@ -128,6 +133,8 @@ def test_cartilage_twin_truth_is_the_elastic_foundation(pkg, tmp_path):
     assert "ef_modulus_scale" not in twin.inputs.meta["contact"]
     back = load_twin(save_twin(twin, tmp_path / "twin", specs=["cartilage_stiffness=-0.6"]))
     assert back.meta["contact_truth"]["ef_modulus_scale"] == pytest.approx(0.4)
+    with pytest.raises(ModelError, match="truth_contact"):
+        make_twin(pkg, {}, frames_per_cycle=4, truth_contact="mujoco-ish")
     # effects that are not contact keep MuJoCo's contact in the truth
     assert "contact_truth" not in make_twin(pkg, parse_effect_spec(["cop_offset=0.01"]), seed=2,
                                             frames_per_cycle=4).meta
@@ -148,8 +155,8 @@ def test_cartilage_twin_against_the_knee_candidates(pkg):
 
 @pytest.mark.slow
 def test_knee_twin_against_the_knee_candidates(pkg):
-    twin = make_twin(pkg, parse_effect_spec(["knee_deformability=0.5"]), seed=11,
-                     frames_per_cycle=20)
+    # elastic-foundation truth: the shipped suite's length (a 20-frame cycle gave shrink 0.56)
+    twin = make_twin(pkg, parse_effect_spec(["knee_deformability=0.5"]), seed=11)
     diag = diagnose(twin.inputs, twin.measurement, twin.train, twin.test,
                     ["knee_deformability", "ligament_stiffness", "cartilage_stiffness",
                      "soft_tissue_artefact", "marker_misplacement"])

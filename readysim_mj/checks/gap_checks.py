@@ -89,13 +89,13 @@ def check_gap_twins(ctx: CheckContext) -> CheckResult:
                     **({} if ctx.quick else {"twins": (">=", 10), "families_not_withheld": ("==", 0)})},
         notes=([f"effect families not withheld in this suite: {', '.join(missing)}"] if missing else [])
         + ["knee_deformable twin: truth settles the secondary knee DOFs per frame by ligaments and "
-           "contact (knee.equilibrium.solve_secondary, contact='auto': MuJoCo contact of the built-in "
-           "model's primitive geoms, no contact meshes); the baseline prescribes them by splines of "
+           "contact (knee.equilibrium.solve_secondary); the baseline prescribes them by splines of "
            "flexion"] * (not ctx.quick)
-        + ["contact-effect twins (truth_contact): the truth's knee balances the elastic foundation "
-           "of the primitive pairs (knee.ef_forces.primitive_layer: triangulated faces, two linear "
-           "layers matching the soft contact at 1 mm), the baseline MuJoCo's soft contact; part of "
-           "their gap is the two laws' shape (F ~ d^2 vs F ~ d), which no candidate removes"]
+        + ["knee twins (truth_contact: cartilage, ligaments, knee deformability): the truth's knee "
+           "balances the elastic foundation of the primitive pairs (knee.ef_forces.primitive_layer: "
+           "triangulated faces, two linear layers matching the soft contact at 1 mm), the baseline "
+           "MuJoCo's soft contact; part of their gap is the two laws' shape (F ~ d^2 vs F ~ d), "
+           "which no candidate removes"]
         * any(r.get("truth_contact") for r in rows),
         tables={"twins": [{k: (round(r[k], 4) if isinstance(r.get(k), float) else r.get(k)) for k in keys}
                           for r in rows]},

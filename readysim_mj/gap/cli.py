@@ -34,7 +34,8 @@ def cli_gap_twin(args: argparse.Namespace) -> int:
     noise = NoiseSpec(marker_mm=args.marker_mm, kin_deg=args.kin_deg, kin_mm=args.kin_mm,
                       force_pct=args.force_pct)
     twin = make_twin(pkg, effects, noise=noise, seed=args.seed,
-                     frames_per_cycle=int(getattr(args, "frames_per_cycle", 40)))
+                     frames_per_cycle=int(getattr(args, "frames_per_cycle", 40)),
+                     truth_contact=str(getattr(args, "truth_contact", "ef")))
     pkg_name = "default" if args.package in (None, "", "default") else str(Path(args.package).resolve())
     out = save_twin(twin, Path(args.out), package=pkg_name, specs=specs)
     print(f"twin with {', '.join(effects) or 'nothing'} withheld (seed {args.seed}, "

@@ -50,7 +50,9 @@ class Effect:
     magnitude: Callable[[float], np.ndarray]
     requires: tuple[str, ...] = ()
     available: Callable[[RunInputs], bool] = lambda inp: True
-    ef_truth: bool = False  # a contact effect: a twin's truth balances the elastic foundation
+    # the effect acts through the knee's ligament-contact balance: a twin's truth balances the
+    # elastic foundation there, not the baseline's soft contact
+    ef_truth: bool = False
 
     @property
     def off(self) -> np.ndarray:
@@ -332,7 +334,7 @@ register_effect(Effect(
     "secondary knee kinematics the ligaments and contact settle change.",
     tuple(Param(g, -0.6, 1.5, 0.0, "-") for g in LIGAMENT_GROUPS),
     ("kinematics:*", "marker:*"), "knee", _ligaments, lambda m: np.array([m, 0.5 * m]),
-    available=_has_knee))
+    available=_has_knee, ef_truth=True))
 
 
 def _cartilage(inp: RunInputs, p: np.ndarray) -> RunInputs:
@@ -379,7 +381,7 @@ register_effect(Effect(
     "and external loads (readysim_mj.knee.equilibrium.solve_secondary), instead of prescribed "
     "by splines of flexion: prescribed + share * (settled - prescribed), share in [0, 1].",
     (Param("share", 0.0, 1.0, 0.0, "-"),), ("kinematics:*", "marker:*", "contact:*"), "knee",
-    _deform, lambda m: np.array([m]), available=_can_deform))
+    _deform, lambda m: np.array([m]), available=_can_deform, ef_truth=True))
 
 
 def families() -> list[str]:

@@ -9,17 +9,17 @@ knee kinematics (``kin_deg`` 0.5 deg, ``kin_mm`` 0.5 mm), torques and activation
 the "measured" plates carry the true COP minus the offset. The diagnosis sees only the
 measurement and the baseline model: the truth parameters stay in ``Twin.truth`` for scoring.
 Knee deformability: the truth's secondary knee coordinates are settled per frame by
-ligaments and contact (:mod:`readysim_mj.gap.deform`: ``solve_secondary`` with
-``contact='auto'``, the elastic foundation where the contact pairs name meshes, MuJoCo's contact
-of primitive geoms on the built-in model; ``Twin.meta['knee_settle']`` says which), while the
-baseline prescribes them by splines of flexion; the truth settles every frame (the diagnosis's
-effect every ``SETTLE_STEP``-th frame, splined in time), at the true poses.
-Contact effects (``Effect.ef_truth``, e.g. cartilage stiffness): the truth's knee (its knee
-table, and its per-frame settling when deformability is withheld too) balances the elastic
-foundation (``contact_law='ef'``: on the built-in model's primitive pairs their triangulated
-faces, :func:`readysim_mj.knee.ef_forces.primitive_layer`), not MuJoCo's soft contact that
-the diagnosis's baseline uses, so the truth is not the diagnosis's own code path;
-``Twin.meta['contact_truth']`` says so.
+ligaments and contact (:mod:`readysim_mj.gap.deform`, ``solve_secondary``;
+``Twin.meta['knee_settle']`` says with which contact law), while the baseline prescribes them
+by splines of flexion; the truth settles every frame (the diagnosis's effect every
+``SETTLE_STEP``-th frame, splined in time), at the true poses.
+Effects that act through the knee's ligament-contact balance (``Effect.ef_truth``: cartilage
+stiffness, ligament stiffness, knee deformability): the truth's knee (its knee table and its
+per-frame settling) balances the elastic foundation (``contact_law='ef'``: on the built-in
+model's primitive pairs their triangulated faces, :func:`readysim_mj.knee.ef_forces.primitive_layer`),
+not MuJoCo's soft contact that the diagnosis's baseline uses, so the truth is not the
+diagnosis's own code path; ``Twin.meta['contact_truth']`` says so (``make_twin(..., truth_contact="model")``: the
+model's own contact law instead).
 """
 
 from __future__ import annotations
@@ -149,9 +149,19 @@ def _apply_all(inp: RunInputs, effects: Mapping[str, np.ndarray]) -> RunInputs:
     return inp
 
 
+TRUTH_CONTACTS = ("ef", "model")
+
+
 def make_twin(pkg, effects: Mapping[str, np.ndarray], noise: NoiseSpec | None = None, seed: int = 0,
-              frames_per_cycle: int = 40) -> Twin:
-    """Truth = baseline + ``effects`` along :func:`synthetic_trial`; measurement = truth + noise."""
+              frames_per_cycle: int = 40, truth_contact: str = "ef") -> Twin:
+    """Truth = baseline + ``effects`` along :func:`synthetic_trial`; measurement = truth + noise.
+
+    truth_contact: "ef" (default) the truth's knee balances the elastic foundation when a
+    withheld effect acts through the knee's ligament-contact balance (``Effect.ef_truth``);
+    "model": the model's own contact law, the diagnosis's code path (isolates the effect from
+    the two contact laws' difference)."""
+    if truth_contact not in TRUTH_CONTACTS:
+        raise ModelError(f"truth_contact must be one of {TRUTH_CONTACTS}, found {truth_contact!r}")
     noise = noise or NoiseSpec()
     rng = np.random.default_rng(seed)
     t, q, loads, cyc, ph = synthetic_trial(pkg, frames_per_cycle)
@@ -165,7 +175,7 @@ def make_twin(pkg, effects: Mapping[str, np.ndarray], noise: NoiseSpec | None = 
     truth_inp = truth_inp.replace(loads=meas_loads)
     if "knee_deformable_share" in truth_inp.extra:  # the truth settles every frame
         truth_inp = truth_inp.replace(extra={**truth_inp.extra, "knee_settle_step": 1})
-    ef_truth = any(get_effect(e).ef_truth for e in effects)
+    ef_truth = truth_contact == "ef" and any(get_effect(e).ef_truth for e in effects)
     if ef_truth:  # a contact effect: the truth's knee balances the elastic foundation
         truth_inp = truth_inp.replace(extra={**truth_inp.extra, "contact_law": "ef"})
     out = run_pipeline(truth_inp, q_known=q)
