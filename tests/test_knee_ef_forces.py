@@ -62,15 +62,16 @@ def _cap(theta_max: float, n_theta: int, n_phi: int) -> tuple[np.ndarray, np.nda
     return v, f
 
 
-def _package(tmp_path) -> ModelPackage:
+def _spring_rig(base_name: str, base_geom: dict) -> mujoco.MjSpec:
+    """A base body (geom ``base_geom``) and a sphere cap of radius R on x/z slides, pulled down
+    onto it by the tendon spring; no collision (contype 0)."""
     spec = mujoco.MjSpec()
     spec.compiler.degree = False
     spec.option.gravity = [0.0, 0.0, 0.0]
     w = spec.worldbody
     w.add_site(name="anchor", pos=[0.0, 0.0, -1.0])
-    plate = w.add_body(name="plate", pos=[0, 0, 0])
-    plate.add_geom(name="plate_g", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.02, 0.02, 0.001],
-                   pos=[0, 0, -0.001], contype=0, conaffinity=0, mass=1.0)
+    base = w.add_body(name=base_name, pos=[0, 0, 0])
+    base.add_geom(name=f"{base_name}_g", contype=0, conaffinity=0, mass=1.0, **base_geom)
     cap = w.add_body(name="cap", pos=[0, 0, 0])
     cap.add_joint(name="x", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[1, 0, 0], range=[-0.05, 0.05])
     cap.add_joint(name="z", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[0, 0, 1], range=[-0.01, 0.05])
@@ -82,25 +83,36 @@ def _package(tmp_path) -> ModelPackage:
     t.wrap_site("anchor")
     t.stiffness = [K_T, 0.0, 0.0]
     t.springlength = [L0, L0]
-    model = spec.compile()
-    _write_obj(tmp_path / "plate.obj", *_grid(0.02, 40))
-    _write_obj(tmp_path / "cap.obj", *_cap(0.6, 30, 48))
-    layer = {"thickness": H, "use_variable_thickness": False, "elastic_modulus": E, "poissons_ratio": NU}
-    meta = {
+    return spec
+
+
+def _slide_meta(contact: dict) -> dict:
+    """Package metadata of the rig: x and z secondary, ``contact`` as meta['contact']."""
+    return {
         "coordinates": [
             {"name": n, "joint": n, "motion_type": "translational", "range": r, "default": 0.0,
              "role": "secondary"} for n, r in (("x", [-0.05, 0.05]), ("z", [-0.01, 0.05]))
         ],
         "joints": [{"joint": n, "coordinate": n, "function": None} for n in ("x", "z")],
-        "contact": {
-            "meshes": [{"name": "cap_cart", "body": "cap", "mesh_file": str(tmp_path / "cap.obj"), **layer},
-                       {"name": "plate_cart", "body": "plate", "mesh_file": str(tmp_path / "plate.obj"),
-                        **layer}],
-            "pairs": [{"name": "c", "target": "cap_cart", "casting": "plate_cart",
-                       "elastic_foundation_formulation": "linear", "min_proximity": 0.0,
-                       "max_proximity": 0.01}],
-        },
+        "contact": contact,
     }
+
+
+def _package(tmp_path) -> ModelPackage:
+    spec = _spring_rig("plate", {"type": mujoco.mjtGeom.mjGEOM_BOX, "size": [0.02, 0.02, 0.001],
+                                 "pos": [0, 0, -0.001]})
+    model = spec.compile()
+    _write_obj(tmp_path / "plate.obj", *_grid(0.02, 40))
+    _write_obj(tmp_path / "cap.obj", *_cap(0.6, 30, 48))
+    layer = {"thickness": H, "use_variable_thickness": False, "elastic_modulus": E, "poissons_ratio": NU}
+    meta = _slide_meta({
+        "meshes": [{"name": "cap_cart", "body": "cap", "mesh_file": str(tmp_path / "cap.obj"), **layer},
+                   {"name": "plate_cart", "body": "plate", "mesh_file": str(tmp_path / "plate.obj"),
+                    **layer}],
+        "pairs": [{"name": "c", "target": "cap_cart", "casting": "plate_cart",
+                   "elastic_foundation_formulation": "linear", "min_proximity": 0.0,
+                   "max_proximity": 0.01}],
+    })
     return ModelPackage(path=None, model=model, spec=spec, meta=meta)
 
 
@@ -318,39 +330,13 @@ def test_cached_ef_contact_matches_at_random_poses():
 def _primitive_package(kind: str) -> ModelPackage:
     """A sphere of radius R pressed by the tendon spring onto a box face (kind 'box') or onto a
     second sphere of radius R (kind 'sphere'): primitive geoms, no contact meshes."""
-    spec = mujoco.MjSpec()
-    spec.compiler.degree = False
-    spec.option.gravity = [0.0, 0.0, 0.0]
-    w = spec.worldbody
-    w.add_site(name="anchor", pos=[0.0, 0.0, -1.0])
-    base = w.add_body(name="base", pos=[0, 0, 0])
-    if kind == "box":
-        base.add_geom(name="base_g", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.015, 0.012, 0.002],
-                      pos=[0, 0, -0.002], contype=0, conaffinity=0, mass=1.0)
-    else:
-        base.add_geom(name="base_g", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[R, 0, 0],
-                      pos=[0, 0, -R], contype=0, conaffinity=0, mass=1.0)
-    cap = w.add_body(name="cap", pos=[0, 0, 0])
-    cap.add_joint(name="x", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[1, 0, 0], range=[-0.05, 0.05])
-    cap.add_joint(name="z", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[0, 0, 1], range=[-0.01, 0.05])
-    cap.add_geom(name="cap_g", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[R, 0, 0], pos=[0, 0, R],
-                 contype=0, conaffinity=0, mass=0.5)
-    cap.add_site(name="centre")
-    t = spec.add_tendon(name="spring")
-    t.wrap_site("centre")
-    t.wrap_site("anchor")
-    t.stiffness = [K_T, 0.0, 0.0]
-    t.springlength = [L0, L0]
+    geom = ({"type": mujoco.mjtGeom.mjGEOM_BOX, "size": [0.015, 0.012, 0.002], "pos": [0, 0, -0.002]}
+            if kind == "box" else
+            {"type": mujoco.mjtGeom.mjGEOM_SPHERE, "size": [R, 0, 0], "pos": [0, 0, -R]})
+    spec = _spring_rig("base", geom)
     model = spec.compile()
-    meta = {
-        "coordinates": [
-            {"name": n, "joint": n, "motion_type": "translational", "range": r, "default": 0.0,
-             "role": "secondary"} for n, r in (("x", [-0.05, 0.05]), ("z", [-0.01, 0.05]))
-        ],
-        "joints": [{"joint": n, "coordinate": n, "function": None} for n in ("x", "z")],
-        "contact": {"pairs": [{"name": "c", "geoms": ["cap_g", "base_g"],
-                               "normal_stiffness_n_per_m": 2.0e5}]},
-    }
+    meta = _slide_meta({"pairs": [{"name": "c", "geoms": ["cap_g", "base_g"],
+                                   "normal_stiffness_n_per_m": 2.0e5}]})
     return ModelPackage(path=None, model=model, spec=spec, meta=meta)
 
 
