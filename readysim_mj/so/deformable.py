@@ -701,6 +701,15 @@ def _settle(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, F: np.ndarray
     return solve_secondary(dm.pkg, q, loads, init=np.asarray(init, float), **opts)
 
 
+def _over_budget(limit: float | None, c_start: float, it: int) -> str | None:
+    """The 'time budget' reason once a frame has used ``limit`` s of process CPU since
+    ``c_start`` (never before its first linearisation), else None."""
+    if limit is not None and it > 0 and _time.process_time() - c_start > limit:
+        return (f"time budget: {limit:g} s CPU (SOSettings.frame_cpu_limit_s) used after "
+                f"{it} linearisations")
+    return None
+
+
 def _equilibrate_loop(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, qs: np.ndarray,
                       x: np.ndarray, state: Any, residual: Any, static: _Static,
                       warm: bool, tensions: Any) -> tuple:
@@ -736,9 +745,8 @@ def _equilibrate_loop(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, qs:
     trust = TRUST0 if ADAPT_TRUST_EQ else TRUST_MAX
     feasible, feas_best = 0, (np.inf, None)
     while it < st.max_outer:
-        if limit is not None and it > 0 and _time.process_time() - c_start > limit:
-            reason = (f"time budget: {limit:g} s CPU (SOSettings.frame_cpu_limit_s) used after "
-                      f"{it} linearisations")
+        if (over := _over_budget(limit, c_start, it)) is not None:
+            reason = over
             break
         it += 1
         S = state(qs)
@@ -913,9 +921,8 @@ def _trust_loop(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, qs: np.nd
     A = b = np.zeros(0)
     converged, reason = False, f"no convergence in {st.max_outer} linearisations"
     while it < st.max_outer:
-        if limit is not None and it > 0 and _time.process_time() - c_start > limit:
-            reason = (f"time budget: {limit:g} s CPU (SOSettings.frame_cpu_limit_s) used after "
-                      f"{it} linearisations")
+        if (over := _over_budget(limit, c_start, it)) is not None:
+            reason = over
             break
         it += 1
         if K is None:  # a refused step keeps the iterate and its linearisation
