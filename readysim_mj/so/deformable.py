@@ -49,8 +49,8 @@ the rest, then the lower cost; ``frame_cpu_limit_s`` applies to each start). Mea
 (median) instead of 3.07 s; off by default until the activation fixed point converges in that
 basin.
 Why frames stay "equilibrium met" (measured on lenhart2015 overground_17 with the QP's cost
-printed per linearisation): at 1.325 and 1.345 s the cost holds within 1e-7 relative over ten
-linearisations while the proposals keep moving activations by 0.004-0.009 (a flat optimum); an
+printed per linearisation): at 1.325 and 1.345 s the cost holds within 3e-6 relative over ten
+linearisations while the proposals keep moving activations by 0.001-0.004 (a flat optimum); an
 optimality stop (relative cost change < 1e-4) there converges 1.325-1.365 s in 2-6
 linearisations but onto the quadriceps-on side (1.365 s: TF 3.52 BW, PF 0.56 BW, cost
 13468.6 vs the activation test's unsettled best 1.74 / 0.008 BW at 13641.9), i.e. the
