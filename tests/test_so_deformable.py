@@ -220,8 +220,8 @@ def test_so_healthy_quick(shared_data: Path) -> None:
 
 
 def test_methods_agree_and_bad_method_raises(monkeypatch: pytest.MonkeyPatch) -> None:
-    """The default 'equilibrate' alternation, the 'trust' SQP and the plain SQP find the same
-    frame on the slider pendulum once the trust method's primary band is narrow; with its
+    """The 'equilibrate' alternation, the 'reduced' SLSQP, the default 'polished' (the two in
+    turn), the 'trust' SQP and the plain SQP find the same frame on the slider pendulum once the trust method's primary band is narrow; with its
     default band (half residual_tol) it meets the band and costs no more than the exact-row
     SQP (the band relaxes the rows); an unknown method is a clear error."""
     import readysim_mj.so.deformable as deformable
@@ -233,8 +233,11 @@ def test_methods_agree_and_bad_method_raises(monkeypatch: pytest.MonkeyPatch) ->
     dm = deformable_model(pkg, None, st)
     args = (dm, kin.q[1], kin.qdot[1], idr.generalized_forces[1])
     b = solve_frame_deformable(*args, method="sqp")
-    c = solve_frame_deformable(*args)  # default: equilibrate
+    c = solve_frame_deformable(*args, method="equilibrate")
     assert bool(b["converged"]) and bool(c["converged"]), (b["status"], c["status"])
+    r = solve_frame_deformable(*args, method="reduced")
+    e = solve_frame_deformable(*args)  # default: polished
+    assert bool(r["converged"]) and bool(e["converged"]), (r["status"], e["status"])
     d = solve_frame_deformable(*args, method="trust")  # band 0.5 x residual_tol
     assert bool(d["converged"]), d["status"]
     prim = [j for j, n in enumerate(dm.som.idm.coordinates) if n not in dm.secondary_names]
@@ -245,11 +248,40 @@ def test_methods_agree_and_bad_method_raises(monkeypatch: pytest.MonkeyPatch) ->
     a = solve_frame_deformable(*args, method="trust")
     assert bool(a["converged"]), a["status"]
     assert float(np.max(np.abs(a["secondary_residual"]))) <= st.eq_tol_force
-    for other in (b, c):
+    for other in (b, c, r, e):
         np.testing.assert_allclose(a["secondary"], other["secondary"], atol=2e-4)
         np.testing.assert_allclose(a["muscle_force"], other["muscle_force"], rtol=0.05, atol=1.0)
     with pytest.raises(ReadySimError, match="method"):
         solve_frame_deformable(*args, method="newton")
+
+
+def test_condense_eliminates_the_secondary_rows() -> None:
+    """The condensed primary rows hold exactly when the full rows hold with the secondary step
+    the secondary rows give: (A_p,x - M A_s,x) z - (b_p - M b_s) = A_p,x z + A_p,dq dq - b_p
+    for dq = K_ss^-1 (b_s - A_s,x z), for any z; and a column acting on the secondary rows
+    only (a quadriceps on a free patella) gets a primary entry through K (its effective moment
+    arm), none without the coupling."""
+    from readysim_mj.so.deformable import _condense
+
+    rng = np.random.default_rng(3)
+    nx, ns, n_prim = 5, 3, 2
+    A = np.zeros((n_prim + ns, nx + 2 * ns))
+    A[:, :nx] = rng.normal(size=(n_prim + ns, nx))
+    A[:n_prim, 0] = 0.0  # column 0 acts on the secondary rows only
+    Kss = rng.normal(size=(ns, ns)) + 4.0 * np.eye(ns)
+    A[n_prim:, nx:nx + ns] = Kss
+    A[:n_prim, nx:nx + ns] = rng.normal(size=(n_prim, ns))
+    A[n_prim:, nx + ns:] = np.eye(ns)  # slacks: dropped by the elimination
+    b = rng.normal(size=n_prim + ns)
+    Ac, bc = _condense(A, b, nx, n_prim)
+    for _ in range(3):
+        z = rng.normal(size=nx)
+        dq = np.linalg.solve(Kss, b[n_prim:] - A[n_prim:, :nx] @ z)
+        full = A[:n_prim, :nx] @ z + A[:n_prim, nx:nx + ns] @ dq - b[:n_prim]
+        np.testing.assert_allclose(Ac @ z - bc, full, atol=1e-10)
+    assert np.all(np.abs(Ac[:, 0]) > 1e-6)
+    A[:n_prim, nx:nx + ns] = 0.0
+    assert np.all(np.abs(_condense(A, b, nx, n_prim)[0][:, 0]) < 1e-12)
 
 
 def test_frame_cpu_budget_stops_a_frame_and_says_so() -> None:

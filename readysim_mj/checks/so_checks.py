@@ -390,6 +390,22 @@ def _stance_inputs(pkg: Any, trc: Path, xml: Path, side_body: str, n_frames: int
             "ik_rms_max_mm": float(1e3 * np.nanmax(ik.rms))}
 
 
+def _reserve_column(so: Any, coordinate: str) -> np.ndarray | None:
+    """The reserve force on ``coordinate`` per frame (N m or N), None without one."""
+    name = f"{coordinate}_reserve"
+    return so.reserve_force[:, list(so.reserve_names).index(name)] if name in so.reserve_names else None
+
+
+def _reserve_peak(so: Any, coordinate: str, rows: np.ndarray | None = None) -> float | None:
+    """max |reserve on ``coordinate``| over ``rows`` (all frames when None); None without a
+    reserve there, NaN over no frame."""
+    col = _reserve_column(so, coordinate)
+    if col is None:
+        return None
+    v = np.abs(col if rows is None else col[rows])
+    return float(np.nanmax(v)) if v.size and np.any(np.isfinite(v)) else float("nan")
+
+
 def _group_peak(so: Any, prefix: str) -> float | None:
     cols = [j for j, n in enumerate(so.ligament_names) if n.upper().startswith(prefix)]
     if not cols:
@@ -452,6 +468,10 @@ def validate_so_healthy(ctx: CheckContext) -> CheckResult:
         "secondary_residual_max": float(np.nanmax(np.abs(so.secondary_residual))),
         "primary_residual_max": float(np.nanmax(np.abs(so.torque_residual[:, prim]))),
         "reserve_max": float(np.nanmax(np.abs(so.reserve_force))),
+        # the knee's flexion moment left to its 1 N m reserve instead of the muscles (the pelvis
+        # residuals, in reserve_max, carry the loads' dynamic inconsistency and no muscle acts there)
+        "knee_reserve_max_nm": _reserve_peak(so, "knee_flex_r", ok),
+        "knee_reserve_max_nm_all_frames": _reserve_peak(so, "knee_flex_r"),
         "iterations_median": float(np.median(so.iterations)),
         "frame_ms_median": float(np.median(so.frame_time_s) * 1e3),
         "cpu_ms_median": float(np.nanmedian(so.cpu_time_s) * 1e3),
@@ -459,7 +479,9 @@ def validate_so_healthy(ctx: CheckContext) -> CheckResult:
         "ik_rms_max_mm": inp["ik_rms_max_mm"],
         "total_wall_s": time.perf_counter() - t_start,
     }
+    kr = _reserve_column(so, "knee_flex_r")
     rows = [{"time": float(so.time[i]), "converged": bool(so.converged[i]),
+             "knee_reserve_nm": float(kr[i]) if kr is not None else float("nan"),
              "tf_bw": float(so.tf_total_bw[i]), "tf_medial_bw": float(so.tf_medial_bw[i]),
              "tf_lateral_bw": float(so.tf_lateral_bw[i]), "pf_bw": float(so.pf_total_bw[i]),
              "iterations": int(so.iterations[i]), "status": so.status[i][:120]}

@@ -14,7 +14,34 @@ frame's inertial and external-load share from inverse dynamics (held in coordina
 secondary motion moves the loads' points by millimetres). Primary rows are the SO's
 constraints (reserves act there only); secondary rows are the knee's equilibrium (no reserves).
 
-Default method 'equilibrate' (``solve_frame_deformable(..., method="equilibrate")``): the
+Default method 'polished': the 'equilibrate' alternation below, then, when it has not converged,
+the 'reduced' SLSQP from its result (``_polished_loop``). Method 'reduced': the secondary
+coordinates are a function of the activations, q_s(z), the knee solver's equilibrium under the
+tensions of z, so the unknowns are z = [a, x]: min sum |s z + o|^p subject to the primary
+residual r_p(z) = 0, with d r_p / d z through K by the implicit function theorem
+(``_condense``) and SLSQP's quasi-Newton model of the Lagrangian for the curvature a
+linearisation misses (the moment arms move as the knee deforms under the muscle forces);
+converged at a feasible iterate after ``REDUCED_CALM`` SLSQP steps that change the activations
+by < tol_activation and the cost by < tol_activation^2 (SLSQP's own test also wants the
+constraint violation below its ftol, which the knee solves' tolerance keeps out of reach).
+Alone, from a warm start with the quadriceps off, SLSQP stays there: with the patellar ligament
+slack the derivative gives the quadriceps no knee moment arm (a kink of the tension-only
+bundles), so that corner is a local optimum; the alternation's knee re-settles under the
+proposed tensions step over it, hence the order.
+The alternation's QP has its secondary rows eliminated the same way (``CONDENSE``): a box on
+the predicted secondary step (``TRUST_MAX``, 5 mm) kept the QP from the step a quadriceps needs
+to tighten a patellar ligament near slack, so the QP left the knee's extension moment to the
+1 N m reserve (measured on lenhart2015 overground_17, session-4 default: knee_flex_r reserve
+up to 32.5 N m over 1.365-1.565 s with the quadriceps at 0 N, frames reported 'converged').
+Measured there (serial chain 1.305-1.425 s, 7 frames): 'polished' converges all 7 with the
+quadriceps on from 1.345 s (vastus medialis 183-560 N, knee reserve <= 0.2 N m, PF 0.25-0.80
+BW) at 12-56 s CPU a frame; 'reduced' alone from the chain converges onto the quadriceps-off
+corner (knee reserve 13-32 N m). The QP cost there is dominated by the pelvis residuals (their
+1 N reserves carry the loads' dynamic inconsistency, 50-300 N, and no muscle acts on them), so
+a relative cost test is blind to the muscles: the "flat optimum" an earlier version of these
+notes described (cost within 3e-6 relative) was that.
+
+Method 'equilibrate' (``solve_frame_deformable(..., method="equilibrate")``): the
 secondary coordinates are always the knee solver's equilibrium
 (:func:`readysim_mj.knee.equilibrium.solve_secondary`, analytic contact stiffness, 0.1 N /
 0.01 N m) under the current tensions and the frame's inertial/external share; the first one
@@ -48,17 +75,16 @@ the rest, then the lower cost; ``frame_cpu_limit_s`` applies to each start). Mea
 1.365 s) but converges strictly on 7 of 34 frames instead of 14, at 17.3 s CPU per frame
 (median) instead of 3.07 s; off by default until the activation fixed point converges in that
 basin.
-Why frames stay "equilibrium met" (measured on lenhart2015 overground_17 with the QP's cost
-printed per linearisation): at 1.325 and 1.345 s the cost holds within 3e-6 relative over ten
-linearisations while the proposals keep moving activations by 0.001-0.004 (a flat optimum); an
-optimality stop (relative cost change < 1e-4) there converges 1.325-1.365 s in 2-6
-linearisations but onto the quadriceps-on side (1.365 s: TF 3.52 BW, PF 0.56 BW, cost
-13468.6 vs the activation test's unsettled best 1.74 / 0.008 BW at 13641.9), i.e. the
-near-flat directions carry the PF load, so the activation test is kept: the frame's loads are
-not yet determined there. A bound of 1 mm
-on the predicted secondary step with 30 feasible linearisations instead of 10 converges 13 of 34
-frames (not 14), two of them lose the equilibrium (1.905, 1.925 s), 7.7 s CPU per frame: not
-adopted.
+These measurements (and the ones below) were taken with the boxed, uncondensed QP
+(``CONDENSE`` off): the quadriceps-off optimum of the warm chain was the knee reserve's (above).
+Earlier notes of the frames that stay "equilibrium met": with the cost printed per linearisation
+it held within 3e-6 relative while the proposals moved activations by 0.001-0.004 (the pelvis
+residuals' share, above); an optimality stop at relative cost change < 1e-4 moved 1.365 s to
+the quadriceps-on side (TF 3.52 BW, PF 0.56 BW, cost 13468.6 vs 13641.9: the difference is
+the knee reserve's 13.2 N m squared). A bound
+of 1 mm on the predicted secondary step with 30 feasible linearisations instead of 10
+converges 13 of 34 frames (not 14), two of them lose the equilibrium (1.905, 1.925 s), 7.7 s
+CPU per frame: not adopted.
 No method puts a reserve on a secondary row (``_qp_rows``): the knee solver has none there, so
 the QP's predictions leant on reserves the knee never applied (measured on lenhart2015
 overground_17, 34 stance frames, with the two changes above: primary residual max 78.7 ->
@@ -152,11 +178,14 @@ FORCE_PASSES = 3  # re-settles under the tensions at the settled pose (equilibra
 ADAPT_TRUST_EQ = False  # adapt the predicted-step trust region to K's prediction quality
 TRUST_MIN_EQ = 5e-5  # m: the smallest trust region on the predicted step (equilibrate)
 FEASIBLE_STALL = 10  # equilibrate: feasible linearisations without settled activations -> stop
+POLISH_AFTER = FEASIBLE_STALL  # polished: feasible linearisations of the alternation before SLSQP
+#   takes over (measured on lenhart2015 overground_17, 1.305-1.425 s: 3 leaves two of 7 frames
+#   unconverged, one at the 300 s budget; 10 converges all 7)
 FEASIBLE_PREFIX = "equilibrium met"  # status of a feasible frame whose activations did not settle
 RELAX_MIN = 0.05  # the smallest under-relaxation of the activation update (equilibrate)
 NONMONOTONE = 1.5  # a step may raise the merit by this factor (the contact force is rough)
 K_AT_ACTIVATIONS = True  # equilibrate: K with the tensions following the fibre lengths
-DEFAULT_METHOD = "equilibrate"  # solve_frame_deformable's method when none is given
+DEFAULT_METHOD = "polished"  # solve_frame_deformable's method when none is given
 STEP_WEIGHT_TRUST = 300.0  # trust: cost weight on the predicted secondary step (per m): 1 mm
 #   costs as much as 0.3 activation; the step is the knee's response, not a lever along the
 #   patella's soft modes
@@ -171,6 +200,12 @@ SETTLE_TIGHT = 0.1  # trust: knee solves to this fraction of the equilibrium tol
 TWO_STARTS = False  # equilibrate/trust: a warm-started frame also runs from the cold start, the
 #   better result (converged, then feasible, then lower cost) is kept (off: see module docs)
 COLD_QP_FIRST = True  # equilibrate, cold start: the first QP before the first knee solve
+REDUCED_FTOL = 1e-6  # reduced: SLSQP's tolerance on the cost change
+REDUCED_CALM = 3  # reduced: this many consecutive SLSQP steps with activations changing by
+#   < tol_activation and the cost by < tol_activation^2 at a feasible iterate end the solve
+#   (measured: SLSQP's own test also wants the constraint violation below its ftol, which the
+#   knee solves' tolerance keeps out of reach: 40 iterations at 3e-4 N m, steps 1e-5)
+CONDENSE = True  # equilibrate: the QP's secondary rows eliminated through K_ss (see module docs)
 
 
 @dataclass(frozen=True, eq=False)
@@ -476,9 +511,9 @@ def solve_frame_deformable(dm: DeformableModel, q: np.ndarray, qdot: np.ndarray,
 
     t0, c0 = _time.perf_counter(), _time.process_time()
     method = DEFAULT_METHOD if method is None else method
-    if method not in ("trust", "equilibrate", "sqp"):
-        raise ReadySimError(f"deformable method {method!r}, expected 'trust', 'equilibrate' or "
-                            "'sqp'")
+    if method not in ("trust", "equilibrate", "sqp", "reduced", "polished"):
+        raise ReadySimError(f"deformable method {method!r}, expected 'polished', 'reduced', "
+                            "'trust', 'equilibrate' or 'sqp'")
     som, st = dm.som, dm.som.settings
     idm = som.idm
     data = mujoco.MjData(idm.model) if data is None else data
@@ -536,8 +571,9 @@ def solve_frame_deformable(dm: DeformableModel, q: np.ndarray, qdot: np.ndarray,
         mats = frame_matrices(som, tdata, qpos, qvel, J)
         return z[:nm] * mats["F1"] + mats["P"]
 
-    if method in ("equilibrate", "trust"):
-        loop = _equilibrate_loop if method == "equilibrate" else _trust_loop
+    if method in ("equilibrate", "trust", "reduced", "polished"):
+        loop = {"equilibrate": _equilibrate_loop, "trust": _trust_loop,
+                "reduced": _reduced_loop, "polished": _polished_loop}[method]
 
         def attempt(qs0: np.ndarray, x0: np.ndarray, warm_: bool) -> tuple:
             try:
@@ -654,6 +690,34 @@ def _qp_step(som: Any, mats: Mapping[str, Any], A: np.ndarray, b: np.ndarray, x:
     return np.clip(zs, lo, hi), bool(qp_ok), status, s_, o_
 
 
+def _qp_condensed(som: Any, mats: Mapping[str, Any], A: np.ndarray, b: np.ndarray, x: np.ndarray,
+                  n_prim: int, lo_x: np.ndarray, hi_x: np.ndarray,
+                  ) -> tuple[np.ndarray | None, bool, Any, np.ndarray, np.ndarray]:
+    """The QP of ``_qp_rows`` with the secondary rows eliminated: they give the secondary step
+    dq = K_ss^-1 (b_s - A_s,x x) (no slack), which the primary rows take in, so the QP is over
+    the activations and reserves alone, and a muscle acting through the secondary motion (a
+    quadriceps on a free patella, through the patellar ligament) enters with its effective
+    moment arm, with no box on the step it needs (a stiff ligament near slack needs a long
+    one). Returns what ``_qp_step`` returns, z = [x, dq, 0]."""
+    from readysim_mj.so.problem import _weights, solve_qp
+
+    nx = x.shape[0]
+    ns = (A.shape[1] - nx) // 2
+    Ap, As = A[:n_prim], A[n_prim:]
+    Kss = As[:, nx:nx + ns]
+    # dq = Kss^-1 (b_s - As_x z): M = Ap_dq Kss^-1
+    M = _ls_solve(Kss.T, Ap[:, nx:nx + ns].T).T
+    Ac = Ap[:, :nx] - M @ As[:, :nx]
+    bc = b[:n_prim] - M @ b[n_prim:]
+    s_, o_ = _weights(som, mats["F1"], mats["P"])
+    xs, qp_ok, status, _ = solve_qp(som, Ac, bc, s_, o_, lo_x, hi_x, np.clip(x, lo_x, hi_x))
+    if not np.all(np.isfinite(xs)):
+        return None, bool(qp_ok), status, s_, o_
+    xs = np.clip(xs, lo_x, hi_x)
+    dq = _ls_solve(Kss, b[n_prim:] - As[:, :nx] @ xs)
+    return np.concatenate([xs, dq, np.zeros(ns)]), bool(qp_ok), status, s_, o_
+
+
 def _qp_rows(S: Mapping[str, Any], K: np.ndarray, rows: np.ndarray, n_prim: int, nm: int, nx: int,
              rscale: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The QP's equality rows in z = [a, x, dq, sigma] (primary rows first, then secondary):
@@ -712,7 +776,7 @@ def _over_budget(limit: float | None, c_start: float, it: int) -> str | None:
 
 def _equilibrate_loop(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, qs: np.ndarray,
                       x: np.ndarray, state: Any, residual: Any, static: _Static,
-                      warm: bool, tensions: Any) -> tuple:
+                      warm: bool, tensions: Any, stall: int | None = None) -> tuple:
     """Activations and secondary coordinates by alternation (see module docs, 'equilibrate'):
     the secondary coordinates always in the knee solver's equilibrium under the current
     tensions, the activations by the linearised QP (secondary rows coupled through the secant
@@ -759,11 +823,17 @@ def _equilibrate_loop(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, qs:
         K = _fd_stiffness(dm, static, qs, extra, F, S["tau"] + D.T @ F,
                           (lambda qq, xx=x: tensions(qq, xx)) if K_AT_ACTIVATIONS else None)
         A, b = _qp_rows(S, K, rows, prim.shape[0], nm, nx, rscale)
-        zs, qp_ok, status, s_, o_ = _qp_step(som, mats, A, b, x, qs, lo_x, hi_x, dm.lower, dm.upper, trust, scale)
+        if CONDENSE:
+            zs, qp_ok, status, s_, o_ = _qp_condensed(som, mats, A, b, x, prim.shape[0], lo_x, hi_x)
+        else:
+            zs, qp_ok, status, s_, o_ = _qp_step(som, mats, A, b, x, qs, lo_x, hi_x, dm.lower,
+                                                 dm.upper, trust, scale)
         if zs is None:
             reason = f"QP failed ({status})"
             break
         xn, dq = zs[:nx], zs[nx:nx + ns]
+        if CONDENSE:  # the prediction only seeds the knee solve: keep it inside the box
+            dq = np.clip(dq * scale, -trust, trust) / scale
         da = float(np.max(np.abs(xn[:nm] - x[:nm]), initial=0.0))
         cost = float(np.sum(np.abs(s_ * xn + o_) ** st.exponent))
         ok_now = (eq_ok and worst <= 1.0
@@ -776,7 +846,7 @@ def _equilibrate_loop(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, qs:
             feasible += 1
             if feasible == 1 or da < feas_best[0]:
                 feas_best = (da, (key, qs, x, F, rp, rs, cost))
-            if feasible >= FEASIBLE_STALL:
+            if feasible >= (FEASIBLE_STALL if stall is None else stall):
                 best = feas_best[1]
                 reason = (f"{FEASIBLE_PREFIX} (strict tolerances) at {feasible} linearisations, "
                           f"activations unsettled: QP proposal change {feas_best[0]:.3g} "
@@ -820,6 +890,177 @@ def _equilibrate_loop(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, qs:
                    f"primary {np.max(np.abs(rp), initial=0.0):.3g}, QP {status})")
     return qs, x, F, rp, rs, converged, reason, it, cost
 
+
+
+class _OverBudget(Exception):
+    """Raised inside the reduced solve when a frame's CPU budget is spent."""
+
+
+class _Settled(Exception):
+    """Raised by the reduced solve's callback at a feasible iterate where SLSQP's iterates
+    have settled (see ``REDUCED_CALM``); carries the iterate."""
+
+    def __init__(self, z: np.ndarray) -> None:
+        super().__init__("settled")
+        self.z = z
+
+
+def _condense(A: np.ndarray, b: np.ndarray, nx: int, n_prim: int) -> tuple[np.ndarray, np.ndarray]:
+    """The rows of ``_qp_rows`` with the secondary step eliminated through the secondary rows
+    (K_ss dq = b_s - A_s,x z): the primary rows' linearisation in z = [a, x] alone,
+    (A_p,x - M A_s,x) z = b_p - M b_s, M = A_p,dq K_ss^-1. Its matrix is d r_p / d z at a
+    settled knee (the secondary coordinates following the tensions)."""
+    ns = (A.shape[1] - nx) // 2
+    Ap, As = A[:n_prim], A[n_prim:]
+    M = _ls_solve(As[:, nx:nx + ns].T, Ap[:, nx:nx + ns].T).T
+    return Ap[:, :nx] - M @ As[:, :nx], b[:n_prim] - M @ b[n_prim:]
+
+
+def _reduced_loop(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, qs: np.ndarray,
+                  x: np.ndarray, state: Any, residual: Any, static: _Static, warm: bool,
+                  tensions: Any) -> tuple:
+    """Activations and reserves by SLSQP on the reduced problem (method 'reduced'): the
+    secondary coordinates are a function of the activations, q_s(z), the knee solver's
+    equilibrium under the tensions of z (re-settled under the tensions at the settled pose),
+    so the unknowns are z = [a, x] alone: min sum |s z + o|^p subject to the primary residual
+    r_p(z) = 0 and the bounds. The constraint Jacobian is d r_p / d z with the knee following
+    (implicit function theorem through K, ``_condense``); SLSQP's quasi-Newton model of the
+    Lagrangian carries the curvature a linearisation alone misses (the moment arms change as
+    the knee deforms under the muscle forces). Converged when SLSQP meets its tolerance on the
+    cost (``REDUCED_FTOL``) and the solution is a knee equilibrium (eq_tol_force /
+    eq_tol_torque) with the primary residual within residual_tol.
+    Returns (qs, x, F, rp, rs, converged, reason, iterations, cost)."""
+    from scipy.optimize import minimize
+
+    from readysim_mj.so.problem import _weights
+
+    som, st = dm.som, dm.som.settings
+    nm, nx = len(som.muscle_names), len(som.muscle_names) + len(som.reserves)
+    sec, prim = dm.sec, dm.prim_rows
+    rows = np.concatenate([prim, sec])
+    rscale = np.where(dm.rot, 1.0 / _LS, 1.0)
+    tol_s = np.where(dm.rot, st.eq_tol_torque, st.eq_tol_force)
+    lo_x, hi_x = som.min_control.copy(), som.max_control.copy()
+    c_start, limit, p = _time.process_time(), st.frame_cpu_limit_s, st.exponent
+    rtol = max(float(st.residual_tol), 1e-12)
+    last = {"qs": np.asarray(qs, float).copy(), "n": 0}
+    memo: dict[bytes, tuple] = {}
+
+    def settled(z: np.ndarray, budget: bool = True) -> tuple:
+        key = z.tobytes()
+        if key not in memo:
+            if budget and (over := _over_budget(limit, c_start, last["n"] + 1)) is not None:
+                raise _OverBudget(over)
+            eq, qn = _consistent_settle(dm, q, extra, z, last["qs"], state, residual, tol_s,
+                                        max_restarts=SETTLE_RESTARTS)
+            S = state(qn)
+            F, rp, rs = residual(S, z)
+            ok = bool(eq.converged) and float(np.max(np.abs(rs) / tol_s)) <= 1.0
+            if ok:
+                last["qs"] = qn
+            if len(memo) > 16:
+                memo.clear()
+            memo[key] = (qn, ok, S, F, rp, rs)
+        return memo[key]
+
+    def linearised(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(d r_p / d z, its right-hand side) at the settled knee of z."""
+        qn, _, S, F, _, _ = settled(z)
+        last["n"] += 1
+        last["z"] = z.copy()  # SLSQP's current iterate
+        K = _fd_stiffness(dm, static, qn, extra, F, S["tau"] + S["D"].T @ F,
+                          (lambda qq, zz=z: tensions(qq, zz)) if K_AT_ACTIVATIONS else None)
+        return _condense(*_qp_rows(S, K, rows, prim.shape[0], nm, nx, rscale), nx, prim.shape[0])
+
+    def cost(z: np.ndarray) -> tuple[float, np.ndarray]:
+        S = settled(z)[2]
+        s_, o_ = _weights(som, S["mats"]["F1"], S["mats"]["P"])
+        u = s_ * z + o_
+        return float(np.sum(np.abs(u) ** p)), p * s_ * np.abs(u) ** (p - 1) * np.sign(u)
+
+    def cons(z: np.ndarray) -> np.ndarray:
+        return settled(z)[4] / rtol
+
+    def cons_jac(z: np.ndarray) -> np.ndarray:
+        return linearised(z)[0] / rtol
+
+    hist: dict[str, Any] = {"z": None, "f": 0.0, "calm": 0}
+
+    def settle_test(zk: np.ndarray) -> None:
+        zk = np.clip(np.asarray(zk, float), lo_x, hi_x)
+        f = cost(zk)[0]
+        if hist["z"] is not None:
+            da = float(np.max(np.abs(zk[:nm] - hist["z"][:nm]), initial=0.0))
+            calm = da < st.tol_activation and abs(f - hist["f"]) <= st.tol_activation ** 2
+            hist["calm"] = hist["calm"] + 1 if calm else 0
+        hist["z"], hist["f"] = zk.copy(), f
+        if hist["calm"] >= REDUCED_CALM:
+            _, ok, _, _, rp, _ = settled(zk)
+            if ok and float(np.max(np.abs(rp), initial=0.0)) <= st.residual_tol:
+                raise _Settled(zk)
+
+    z0 = np.clip(np.asarray(x, float), lo_x, hi_x)
+    reason, converged = "", False
+    best = z0
+    try:
+        if not warm and COLD_QP_FIRST:  # a cold frame: the first activations from one QP
+            from readysim_mj.so.problem import solve_qp
+
+            S0 = state(last["qs"])
+            F0 = residual(S0, z0)[0]
+            K0 = _fd_stiffness(dm, static, last["qs"], extra, F0, S0["tau"] + S0["D"].T @ F0)
+            Ac, bc = _condense(*_qp_rows(S0, K0, rows, prim.shape[0], nm, nx, rscale), nx,
+                               prim.shape[0])
+            s_, o_ = _weights(som, S0["mats"]["F1"], S0["mats"]["P"])
+            zq = solve_qp(som, Ac, bc, s_, o_, lo_x, hi_x, z0)[0]
+            if np.all(np.isfinite(zq)):
+                z0 = np.clip(zq, lo_x, hi_x)
+        best = z0
+        res = minimize(cost, z0, jac=True, method="SLSQP", bounds=list(zip(lo_x, hi_x, strict=True)),
+                       constraints=[{"type": "eq", "fun": cons, "jac": cons_jac}],
+                       options={"maxiter": st.max_outer, "ftol": REDUCED_FTOL},
+                       callback=settle_test)
+        best = np.clip(res.x, lo_x, hi_x)
+        qn, ok, S, F, rp, rs = settled(best)
+        feasible = ok and float(np.max(np.abs(rp), initial=0.0)) <= st.residual_tol
+        converged = bool(res.success) and feasible
+        reason = ("converged" if converged else
+                  f"SLSQP: {res.message}" + ("" if feasible else
+                  f" (secondary residual {np.max(np.abs(rs) / tol_s):.3g} x tol, primary "
+                  f"{np.max(np.abs(rp), initial=0.0):.3g}, knee solve "
+                  f"{'converged' if ok else 'unconverged'})"))
+        it = int(res.nit)
+    except _Settled as e:
+        best, converged, it = e.z, True, last["n"]
+        reason = (f"converged (SLSQP iterates settled: {REDUCED_CALM} steps changing the "
+                  f"activations by < tol_activation {st.tol_activation:g})")
+    except _OverBudget as e:
+        reason, it, best = str(e), last["n"], last.get("z", best)
+    except (SolverError, ReadySimError, np.linalg.LinAlgError) as e:
+        reason, it, best = f"{type(e).__name__}: {e}", last["n"], last.get("z", best)
+    qn, ok, S, F, rp, rs = settled(best, budget=False)
+    c = cost(best)[0]
+    return qn, best, F, rp, rs, converged, reason, it, c
+
+
+def _polished_loop(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, qs: np.ndarray,
+                   x: np.ndarray, state: Any, residual: Any, static: _Static, warm: bool,
+                   tensions: Any) -> tuple:
+    """Method 'polished': the 'equilibrate' alternation (its knee re-settles under the proposed
+    tensions step over the slack region of a ligament, e.g. a patellar tendon that a
+    quadriceps must first tighten, where the derivative alone sees no moment arm), then the
+    'reduced' SLSQP from its result to the optimum's tolerance. The reduced solve's result is
+    kept when it converged; else the alternation's.
+    Returns (qs, x, F, rp, rs, converged, reason, iterations, cost)."""
+    first = _equilibrate_loop(dm, q, extra, qs, x, state, residual, static, warm, tensions,
+                              stall=POLISH_AFTER)
+    if first[5]:
+        return first
+    second = _reduced_loop(dm, q, extra, first[0], first[1], state, residual, static, True,
+                           tensions)
+    if second[5]:
+        return (*second[:6], f"{second[6]} (polished)", first[7] + second[7], second[8])
+    return (*first[:6], f"{first[6]}; polish: {second[6]}", first[7] + second[7], first[8])
 
 
 def _consistent_settle(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, x: np.ndarray,
