@@ -284,6 +284,20 @@ def test_condense_eliminates_the_secondary_rows() -> None:
     assert np.all(np.abs(_condense(A, b, nx, n_prim)[0][:, 0]) < 1e-12)
 
 
+def test_reserve_lean_counts_muscle_crossed_coordinates_only() -> None:
+    """The lean that triggers the cold start: reserves on primary coordinates some muscle
+    crosses; a residual on a coordinate no muscle crosses (the pelvis) does not count."""
+    from readysim_mj.so.deformable import _reserve_lean
+
+    G = np.diag([1.0, 2.0, 1.0])  # one reserve per coordinate, the second of optimal force 2
+    D = np.array([[0.0, 0.04, 0.0], [0.0, 0.0, 0.0]])  # two muscles, one crossing coordinate 1
+    S = {"mats": {"G": G}, "D": D}
+    x = np.array([0.3, 0.1, 50.0, 4.0, 80.0])  # two activations, then the reserve controls
+    prim = np.array([0, 1, 2])
+    assert _reserve_lean(S, x, 2, prim) == pytest.approx(8.0)
+    assert _reserve_lean(S, x, 2, np.array([0, 2])) == 0.0
+
+
 def test_frame_cpu_budget_stops_a_frame_and_says_so() -> None:
     """A zero CPU budget stops the alternation after its first linearisation; the frame is
     flagged (never reported converged unless that one linearisation converged) with the reason."""

@@ -27,7 +27,10 @@ constraint violation below its ftol, which the knee solves' tolerance keeps out 
 Alone, from a warm start with the quadriceps off, SLSQP stays there: with the patellar ligament
 slack the derivative gives the quadriceps no knee moment arm (a kink of the tension-only
 bundles), so that corner is a local optimum; the alternation's knee re-settles under the
-proposed tensions step over it, hence the order.
+proposed tensions step over it, hence the order. The alternation too can converge there from
+a warm start (the derivative sees no moment arm in either), so a warm frame whose reserves on
+muscle-crossed coordinates carry more than ``LEAN_RETRY`` also runs from the cold start, and
+the better result (converged first, then the lower cost) is kept (``_reserve_lean``).
 The alternation's QP has its secondary rows eliminated the same way (``CONDENSE``): a box on
 the predicted secondary step (``TRUST_MAX``, 5 mm) kept the QP from the step a quadriceps needs
 to tighten a patellar ligament near slack, so the QP left the knee's extension moment to the
@@ -197,6 +200,8 @@ TRUST_A0 = 0.1  # trust: first trust region on the activation step (warm start)
 TRUST_A_MIN = 1e-4  # trust: the trust region below which a frame stops as stalled
 SETTLE_TIGHT = 0.1  # trust: knee solves to this fraction of the equilibrium tolerances (the
 #   primary residuals follow the settled pose: a looser solve makes the merit noisy)
+LEAN_RETRY = 2.0  # N m (or N): a warm frame whose reserves on muscle-crossed coordinates carry
+#   more than this also runs from the cold start (the better result is kept)
 TWO_STARTS = False  # equilibrate/trust: a warm-started frame also runs from the cold start, the
 #   better result (converged, then feasible, then lower cost) is kept (off: see module docs)
 COLD_QP_FIRST = True  # equilibrate, cold start: the first QP before the first knee solve
@@ -584,6 +589,18 @@ def solve_frame_deformable(dm: DeformableModel, q: np.ndarray, qdot: np.ndarray,
                         float("nan"))
 
         out = attempt(qs, x, usable)
+        lean = _reserve_lean(state(out[0]), out[1], nm, prim)
+        if usable and not TWO_STARTS and lean > LEAN_RETRY:
+            # a reserve on a coordinate the muscles cross carries load: the warm chain may sit
+            # in the corner where a slack ligament hides a muscle's moment arm (measured: the
+            # quadriceps off through the loading response, the knee reserve at 13-32 N m);
+            # the cold start competes, the better wins
+            cold_qs = np.clip(dm.cold_start.copy() if dm.cold_start is not None
+                              else q[sec].copy(), lo_s, hi_s)
+            other = attempt(cold_qs, np.clip(np.zeros(nx), lo_x, hi_x), False)
+            if _start_rank(other) < _start_rank(out):
+                out = (*other[:6], f"{other[6]} (cold start; the warm one leant {lean:.3g} on a "
+                       f"reserve)", *other[7:])
         if usable and TWO_STARTS:
             # the warm start can carry a worse local optimum along the chain (measured: the
             # quadriceps stay off through stance): the cold start competes, the better wins
@@ -655,6 +672,19 @@ def solve_frame_deformable(dm: DeformableModel, q: np.ndarray, qdot: np.ndarray,
     report = static.report()
     return _frame_result(dm, x, F, qs, report, rp, rs, converged, reason, it,
                          _time.perf_counter() - t0, _time.process_time() - c0, cost)
+
+
+def _reserve_lean(S: Mapping[str, Any], x: np.ndarray, nm: int, prim: np.ndarray) -> float:
+    """The largest |force| (N m or N) of a reserve on a primary coordinate that a muscle
+    crosses (a moment arm above 1e-6 m there), at the state S and controls x; the pelvis
+    residuals (no muscle acts on the free joint) are not counted."""
+    G, D = S["mats"]["G"], S["D"]
+    crossed = np.zeros(G.shape[0], bool)
+    crossed[prim] = np.any(np.abs(D[:, prim]) > 1e-6, axis=0)
+    if not np.any(crossed) or G.shape[1] == 0:
+        return 0.0
+    f = np.abs(G[crossed] * x[nm:][None, :])
+    return float(np.max(f, initial=0.0))
 
 
 def _start_rank(out: tuple) -> tuple[int, float]:
