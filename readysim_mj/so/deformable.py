@@ -733,18 +733,14 @@ def _qp_condensed(som: Any, mats: Mapping[str, Any], A: np.ndarray, b: np.ndarra
 
     nx = x.shape[0]
     ns = (A.shape[1] - nx) // 2
-    Ap, As = A[:n_prim], A[n_prim:]
-    Kss = As[:, nx:nx + ns]
-    # dq = Kss^-1 (b_s - As_x z): M = Ap_dq Kss^-1
-    M = _ls_solve(Kss.T, Ap[:, nx:nx + ns].T).T
-    Ac = Ap[:, :nx] - M @ As[:, :nx]
-    bc = b[:n_prim] - M @ b[n_prim:]
+    As = A[n_prim:]
+    Ac, bc = _condense(A, b, nx, n_prim)
     s_, o_ = _weights(som, mats["F1"], mats["P"])
     xs, qp_ok, status, _ = solve_qp(som, Ac, bc, s_, o_, lo_x, hi_x, np.clip(x, lo_x, hi_x))
     if not np.all(np.isfinite(xs)):
         return None, bool(qp_ok), status, s_, o_
     xs = np.clip(xs, lo_x, hi_x)
-    dq = _ls_solve(Kss, b[n_prim:] - As[:, :nx] @ xs)
+    dq = _ls_solve(As[:, nx:nx + ns], b[n_prim:] - As[:, :nx] @ xs)
     return np.concatenate([xs, dq, np.zeros(ns)]), bool(qp_ok), status, s_, o_
 
 
@@ -957,8 +953,9 @@ def _reduced_loop(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, qs: np.
     (implicit function theorem through K, ``_condense``); SLSQP's quasi-Newton model of the
     Lagrangian carries the curvature a linearisation alone misses (the moment arms change as
     the knee deforms under the muscle forces). Converged when SLSQP meets its tolerance on the
-    cost (``REDUCED_FTOL``) and the solution is a knee equilibrium (eq_tol_force /
-    eq_tol_torque) with the primary residual within residual_tol.
+    cost (``REDUCED_FTOL``) or its iterates settle (``REDUCED_CALM``), and the solution is a
+    knee equilibrium (eq_tol_force / eq_tol_torque) with the primary residual within
+    residual_tol.
     Returns (qs, x, F, rp, rs, converged, reason, iterations, cost)."""
     from scipy.optimize import minimize
 
