@@ -42,13 +42,7 @@ BW) at 12-56 s CPU a frame; 'reduced' alone from the chain converges onto the qu
 corner (knee reserve 13-32 N m). The QP cost there is dominated by the pelvis residuals (their
 1 N reserves carry the loads' dynamic inconsistency, 50-300 N, and no muscle acts on them), so
 a relative cost test is blind to the muscles: the "flat optimum" an earlier version of these
-notes described (cost within 3e-6 relative) was that. Worse, they were a lever: the gravity of
-the displaced shank and patella moves the pelvis rows by a fraction of a N m, which a 100 N
-residual squares into cost (measured at 1.725 s: the converged optimum paid 1.47 more in
-activations, the biceps femoris short head against the vasti, TF 5.52 BW, to lower the pelvis
-residuals' cost by 5.8). Reserves on rows no muscle crosses are pinned by their own rows, so
-the deformable cost gives them no weight (``_dweights``; the frame's reported 'cost' is that
-cost).
+notes described (cost within 3e-6 relative) was that.
 
 Method 'equilibrate' (``solve_frame_deformable(..., method="equilibrate")``): the
 secondary coordinates are always the knee solver's equilibrium
