@@ -298,27 +298,6 @@ def test_reserve_lean_counts_muscle_crossed_coordinates_only() -> None:
     assert _reserve_lean(S, x, 2, np.array([0, 2])) == 0.0
 
 
-def test_reserves_of_rows_no_muscle_crosses_cost_nothing() -> None:
-    """A reserve acting only on rows no muscle crosses (a pelvis residual) is free in the
-    deformable cost; one sharing a crossed row, or acting on a crossed row, keeps its weight."""
-    from readysim_mj.so.deformable import _dweights, _free_reserves
-    from readysim_mj.so.problem import _weights
-
-    G = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.5], [0.0, 0.0, 1.0]])
-    D = np.array([[0.0, 0.0, 0.03]])  # one muscle, crossing coordinate 2 only
-    free = _free_reserves(G, D, np.array([0, 1, 2]))
-    assert free.tolist() == [True, True, False]
-    pkg = _slider_pendulum()
-    dm = deformable_model(pkg, None, SOSettings(mode="deformable"))
-    nm, nr = len(dm.som.muscle_names), len(dm.som.reserves)
-    mats = {"F1": np.full(nm, 100.0), "P": np.zeros(nm), "free_reserve": np.zeros(nr, bool)}
-    base = _weights(dm.som, mats["F1"], mats["P"])[0]
-    np.testing.assert_array_equal(_dweights(dm.som, mats)[0], base)
-    mats["free_reserve"] = np.ones(nr, bool)
-    s_ = _dweights(dm.som, mats)[0]
-    assert np.all(s_[nm:] == 0.0) and np.array_equal(s_[:nm], base[:nm])
-
-
 def test_frame_cpu_budget_stops_a_frame_and_says_so() -> None:
     """A zero CPU budget stops the alternation after its first linearisation; the frame is
     flagged (never reported converged unless that one linearisation converged) with the reason."""

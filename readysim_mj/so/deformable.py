@@ -552,7 +552,6 @@ def solve_frame_deformable(dm: DeformableModel, q: np.ndarray, qdot: np.ndarray,
         qpos, qvel, _, J = map_state(idm, c, qdot)
         mats = frame_matrices(som, data, qpos, qvel, J)
         tau_s, D = static.eval(qs_)
-        mats["free_reserve"] = _free_reserves(mats["G"], D, prim)
         return {"qs": qs_.copy(), "mats": mats, "tau": tau_s + extra, "D": D}
 
     def residual(S: dict[str, Any], z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -675,31 +674,6 @@ def solve_frame_deformable(dm: DeformableModel, q: np.ndarray, qdot: np.ndarray,
                          _time.perf_counter() - t0, _time.process_time() - c0, cost)
 
 
-def _free_reserves(G: np.ndarray, D: np.ndarray, prim: np.ndarray) -> np.ndarray:
-    """(R,) bool: reserves acting only on primary rows no muscle crosses (a moment arm above
-    1e-6 m), e.g. the pelvis residuals and the reserves of limbs without muscles."""
-    free_row = np.zeros(G.shape[0], bool)
-    free_row[prim] = ~np.any(np.abs(D[:, prim]) > 1e-6, axis=0)
-    acts = np.abs(G) > 0.0
-    return np.any(acts, axis=0) & ~np.any(acts & ~free_row[:, None], axis=0)
-
-
-def _dweights(som: Any, mats: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
-    """The SO's cost weights (``problem._weights``) with no weight on the reserves of rows no
-    muscle crosses (``mats['free_reserve']``): their rows pin them, and their cost would only
-    reward moving the knee (the gravity of the displaced shank and patella changes the
-    pelvis rows by a fraction of a N m, which a residual of 100 N squares into cost)."""
-    from readysim_mj.so.problem import _weights
-
-    s_, o_ = _weights(som, mats["F1"], mats["P"])
-    free = mats.get("free_reserve")
-    if free is not None and np.any(free):
-        nm = mats["F1"].shape[0]
-        s_ = s_.copy()
-        s_[nm:][free] = 0.0
-    return s_, o_
-
-
 def _reserve_lean(S: Mapping[str, Any], x: np.ndarray, nm: int, prim: np.ndarray) -> float:
     """The largest |force| (N m or N) of a reserve on a primary coordinate that a muscle
     crosses (a moment arm above 1e-6 m there), at the state S and controls x; the pelvis
@@ -731,10 +705,10 @@ def _qp_step(som: Any, mats: Mapping[str, Any], A: np.ndarray, b: np.ndarray, x:
     step inside the trust region and the coordinate range. Returns (z clipped to its bounds, or
     None when the QP gives non-finite values; whether the QP solved; its status; the muscle
     weights s_, o_)."""
-    from readysim_mj.so.problem import solve_qp
+    from readysim_mj.so.problem import _weights, solve_qp
 
     ns = qs.shape[0]
-    s_, o_ = _dweights(som, mats)
+    s_, o_ = _weights(som, mats["F1"], mats["P"])
     sw = np.concatenate([s_, np.full(ns, step_weight) * scale, np.full(ns, slack_weight)])
     ow = np.concatenate([o_, np.zeros(2 * ns)])
     lo = np.concatenate([lo_x, np.maximum(-trust / scale, lo_s - qs), np.full(ns, -np.inf)])
@@ -755,13 +729,13 @@ def _qp_condensed(som: Any, mats: Mapping[str, Any], A: np.ndarray, b: np.ndarra
     quadriceps on a free patella, through the patellar ligament) enters with its effective
     moment arm, with no box on the step it needs (a stiff ligament near slack needs a long
     one). Returns what ``_qp_step`` returns, z = [x, dq, 0]."""
-    from readysim_mj.so.problem import solve_qp
+    from readysim_mj.so.problem import _weights, solve_qp
 
     nx = x.shape[0]
     ns = (A.shape[1] - nx) // 2
     As = A[n_prim:]
     Ac, bc = _condense(A, b, nx, n_prim)
-    s_, o_ = _dweights(som, mats)
+    s_, o_ = _weights(som, mats["F1"], mats["P"])
     xs, qp_ok, status, _ = solve_qp(som, Ac, bc, s_, o_, lo_x, hi_x, np.clip(x, lo_x, hi_x))
     if not np.all(np.isfinite(xs)):
         return None, bool(qp_ok), status, s_, o_
@@ -985,6 +959,8 @@ def _reduced_loop(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, qs: np.
     Returns (qs, x, F, rp, rs, converged, reason, iterations, cost)."""
     from scipy.optimize import minimize
 
+    from readysim_mj.so.problem import _weights
+
     som, st = dm.som, dm.som.settings
     nm, nx = len(som.muscle_names), len(som.muscle_names) + len(som.reserves)
     sec, prim = dm.sec, dm.prim_rows
@@ -1025,7 +1001,7 @@ def _reduced_loop(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, qs: np.
 
     def cost(z: np.ndarray) -> tuple[float, np.ndarray]:
         S = settled(z)[2]
-        s_, o_ = _dweights(som, S["mats"])
+        s_, o_ = _weights(som, S["mats"]["F1"], S["mats"]["P"])
         u = s_ * z + o_
         return float(np.sum(np.abs(u) ** p)), p * s_ * np.abs(u) ** (p - 1) * np.sign(u)
 
@@ -1062,7 +1038,7 @@ def _reduced_loop(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, qs: np.
             K0 = _fd_stiffness(dm, static, last["qs"], extra, F0, S0["tau"] + S0["D"].T @ F0)
             Ac, bc = _condense(*_qp_rows(S0, K0, rows, prim.shape[0], nm, nx, rscale), nx,
                                prim.shape[0])
-            s_, o_ = _dweights(som, S0["mats"])
+            s_, o_ = _weights(som, S0["mats"]["F1"], S0["mats"]["P"])
             zq = solve_qp(som, Ac, bc, s_, o_, lo_x, hi_x, z0)[0]
             if np.all(np.isfinite(zq)):
                 z0 = np.clip(zq, lo_x, hi_x)
@@ -1157,6 +1133,8 @@ def _trust_loop(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, qs: np.nd
     primary residual within residual_tol and the QP's proposal, inside a region it does not
     reach, changes the activations by < tol_activation.
     Returns (qs, x, F, rp, rs, converged, reason, iterations, cost)."""
+    from readysim_mj.so.problem import _weights
+
     som, st = dm.som, dm.som.settings
     nm, ns = len(som.muscle_names), len(dm.sec)
     nx = nm + len(som.reserves)
@@ -1170,7 +1148,7 @@ def _trust_loop(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, qs: np.nd
     c_start, limit = _time.process_time(), st.frame_cpu_limit_s
 
     def cost_of(S: Mapping[str, Any], xx: np.ndarray) -> float:
-        s_, o_ = _dweights(som, S["mats"])
+        s_, o_ = _weights(som, S["mats"]["F1"], S["mats"]["P"])
         return float(np.sum(np.abs(s_ * xx + o_) ** p))
 
     # the QP keeps the linearised primary residuals inside half their tolerance, not at zero
