@@ -42,7 +42,12 @@ BW) at 12-56 s CPU a frame; 'reduced' alone from the chain converges onto the qu
 corner (knee reserve 13-32 N m). The QP cost there is dominated by the pelvis residuals (their
 1 N reserves carry the loads' dynamic inconsistency, 50-300 N, and no muscle acts on them), so
 a relative cost test is blind to the muscles: the "flat optimum" an earlier version of these
-notes described (cost within 3e-6 relative) was that.
+notes described (cost within 3e-6 relative) was that. They are also a lever: the gravity of the
+displaced shank and patella moves the pelvis rows by a fraction of a N m, which a 100 N residual
+squares into cost (measured at 1.725 s: the converged optimum pays 1.47 more in activations,
+the biceps femoris short head against the vasti, TF 5.52 BW, to lower the pelvis residuals'
+cost by 5.8). Giving those reserves no weight (their own rows pin them) was tried; its full
+run had not finished in 47 CPU minutes on one worker (vs 25 for this version), so it is not in.
 
 Method 'equilibrate' (``solve_frame_deformable(..., method="equilibrate")``): the
 secondary coordinates are always the knee solver's equilibrium
