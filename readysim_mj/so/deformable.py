@@ -47,7 +47,8 @@ displaced shank and patella moves the pelvis rows by a fraction of a N m, which 
 squares into cost (measured at 1.725 s: the converged optimum pays 1.47 more in activations,
 the biceps femoris short head against the vasti, TF 5.52 BW, to lower the pelvis residuals'
 cost by 5.8). Giving those reserves no weight (their own rows pin them) was tried; its full
-run had not finished in 47 CPU minutes on one worker (vs 25 for this version), so it is not in.
+run had not finished after 47 CPU minutes on one worker (this version's whole run: 1377.7 s
+wall), so it is not in.
 
 Method 'equilibrate' (``solve_frame_deformable(..., method="equilibrate")``): the
 secondary coordinates are always the knee solver's equilibrium
@@ -214,7 +215,7 @@ REDUCED_FTOL = 1e-6  # reduced: SLSQP's tolerance on the cost change
 REDUCED_CALM = 3  # reduced: this many consecutive SLSQP steps with activations changing by
 #   < tol_activation and the cost by < tol_activation^2 at a feasible iterate end the solve
 #   (measured: SLSQP's own test also wants the constraint violation below its ftol, which the
-#   knee solves' tolerance keeps out of reach: 40 iterations at 3e-4 N m, steps 1e-5)
+#   knee solves' tolerance keeps out of reach: 40 iterations at 3e-4 N m, steps <= 5e-5)
 CONDENSE = True  # equilibrate: the QP's secondary rows eliminated through K_ss (see module docs)
 
 
@@ -594,8 +595,8 @@ def solve_frame_deformable(dm: DeformableModel, q: np.ndarray, qdot: np.ndarray,
                         float("nan"))
 
         out = attempt(qs, x, usable)
-        lean = _reserve_lean(state(out[0]), out[1], nm, prim)
-        if usable and not TWO_STARTS and lean > LEAN_RETRY:
+        lean = _reserve_lean(state(out[0]), out[1], nm, prim) if usable and not TWO_STARTS else 0.0
+        if lean > LEAN_RETRY:
             # a reserve on a coordinate the muscles cross carries load: the warm chain may sit
             # in the corner where a slack ligament hides a muscle's moment arm (measured: the
             # quadriceps off through the loading response, the knee reserve at 13-32 N m);
@@ -1036,17 +1037,13 @@ def _reduced_loop(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, qs: np.
     best = z0
     try:
         if not warm and COLD_QP_FIRST:  # a cold frame: the first activations from one QP
-            from readysim_mj.so.problem import solve_qp
-
             S0 = state(last["qs"])
             F0 = residual(S0, z0)[0]
             K0 = _fd_stiffness(dm, static, last["qs"], extra, F0, S0["tau"] + S0["D"].T @ F0)
-            Ac, bc = _condense(*_qp_rows(S0, K0, rows, prim.shape[0], nm, nx, rscale), nx,
-                               prim.shape[0])
-            s_, o_ = _weights(som, S0["mats"]["F1"], S0["mats"]["P"])
-            zq = solve_qp(som, Ac, bc, s_, o_, lo_x, hi_x, z0)[0]
-            if np.all(np.isfinite(zq)):
-                z0 = np.clip(zq, lo_x, hi_x)
+            A0, b0 = _qp_rows(S0, K0, rows, prim.shape[0], nm, nx, rscale)
+            zq = _qp_condensed(som, S0["mats"], A0, b0, z0, prim.shape[0], lo_x, hi_x)[0]
+            if zq is not None:
+                z0 = zq[:nx]
         best = z0
         res = minimize(cost, z0, jac=True, method="SLSQP", bounds=list(zip(lo_x, hi_x, strict=True)),
                        constraints=[{"type": "eq", "fun": cons, "jac": cons_jac}],
