@@ -211,7 +211,7 @@ def _cmd_so(args: argparse.Namespace) -> int:
     idr = inverse_dynamics(pkg, kin, loads)
     reserves = read_reserve_actuators(args.reserves) if args.reserves else None
     settings = SOSettings(cost=args.cost, exponent=args.exponent, mode=args.mode,
-                          executor=args.executor, workers=args.workers)
+                          executor=args.executor, workers=args.workers, chunk=args.chunk)
     res = static_optimization(pkg, kin, idr, reserves=reserves, settings=settings,
                               out_dir=Path(args.out) / "so_frames" if args.mode == "deformable" else None,
                               resume=args.resume)
@@ -476,6 +476,9 @@ def build_parser() -> argparse.ArgumentParser:
     po.add_argument("--executor", default="serial",
                     help="deformable frames: serial, process (a local pool), dask (local cluster) or dask://HOST:PORT")
     po.add_argument("--workers", type=int, default=None, help="pool / local Dask workers")
+    po.add_argument("--chunk", type=int, default=None,
+                    help="deformable: frames per warm-started chain, the unit a worker takes "
+                         "(default 32; the results depend on it, not on the workers)")
     po.add_argument("--resume", action="store_true",
                     help="deformable: continue a killed run from its per-frame checkpoints")
     po.add_argument("-o", "--out", required=True, help="output folder")

@@ -35,13 +35,22 @@ def _muscle(name: str, f0: float = 1000.0) -> dict:
             "max_contraction_velocity": 10.0, "curves": {}}
 
 
-def _slider_pendulum() -> ModelPackage:
+def _slider_pendulum(root: bool = False) -> ModelPackage:
     """A link on a hinge (primary theta), a small body on it sliding along the link's x axis
-    on a spring (secondary s), and two muscles from the ground to that body."""
+    on a spring (secondary s), and two muscles from the ground to that body. root: the ground
+    is itself a body on a hinge (primary 'root', first) that carries the muscles' origins, so
+    no muscle crosses it (as the pelvis free joint)."""
     spec = mujoco.MjSpec()
     spec.compiler.degree = False
     spec.option.gravity = [0, -9.81, 0]
     w = spec.worldbody
+    if root:
+        w = w.add_body(name="base", pos=[0.05, 0.0, 0.0])
+        w.add_joint(name="root", type=mujoco.mjtJoint.mjJNT_HINGE, axis=[0, 0, 1], pos=[-0.05, 0, 0])
+        w.add_geom(type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[0.02])
+        w.mass = 2.0
+        w.inertia = [0.02, 0.02, 0.02]
+        w.explicitinertial = True
     link = w.add_body(name="link")
     link.add_joint(name="theta", type=mujoco.mjtJoint.mjJNT_HINGE, axis=[0, 0, 1])
     link.add_geom(type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[0.02], pos=[0, -LEN, 0])
@@ -64,14 +73,17 @@ def _slider_pendulum() -> ModelPackage:
         t.wrap_site(f"{name}_i")
         meta_m.append(_muscle(name))
     model = spec.compile()
-    meta = {"coordinates": [
+    rc = [{"name": "root", "motion_type": "rotational", "default": 0.0, "range": [-3, 3],
+           "locked": False, "role": "primary"}] if root else []
+    rj = [{"joint": "root", "coordinate": "root", "function": None}] if root else []
+    meta = {"coordinates": [*rc,
         {"name": "theta", "motion_type": "rotational", "default": 0.0, "range": [-3, 3],
          "locked": False, "role": "primary"},
         {"name": "s", "motion_type": "translational", "default": 0.0, "range": [-0.05, 0.05],
          "locked": False, "role": "secondary"}],
-        "joints": [{"joint": "theta", "coordinate": "theta", "function": None},
+        "joints": [*rj, {"joint": "theta", "coordinate": "theta", "function": None},
                    {"joint": "s", "coordinate": "s", "function": None}],
-        "muscles": meta_m, "provenance": {"total_mass_kg": 3.05}}
+        "muscles": meta_m, "provenance": {"total_mass_kg": 5.05 if root else 3.05}}
     return ModelPackage(path=None, model=model, spec=spec, meta=meta)
 
 
@@ -284,6 +296,46 @@ def test_condense_eliminates_the_secondary_rows() -> None:
     assert np.all(np.abs(_condense(A, b, nx, n_prim)[0][:, 0]) < 1e-12)
 
 
+def test_free_rows_are_pinned_by_their_reserves_not_levers(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A primary coordinate no muscle crosses (the root hinge carrying the muscles' origins,
+    as the pelvis) leaves the optimisation: its reserve balances its row at the solution,
+    whatever that reserve's weight, and the muscles are the same with a weight of 1 or 1e4;
+    kept in the optimisation, a heavy weight makes the root's gravity moment (it moves with
+    the slider) a lever on the activations."""
+    import readysim_mj.so.deformable as deformable
+    from readysim_mj.so.problem import Reserve
+
+    pkg = _slider_pendulum(root=True)
+    t = np.linspace(0.0, 0.1, 2)
+    q = np.column_stack([np.full(2, 0.4), 0.3 + 0.5 * t, np.zeros(2)])
+    qd = np.column_stack([np.zeros(2), np.full(2, 0.5), np.zeros(2)])
+    kin = Kinematics(time=t, coordinates=("root", "theta", "s"), q=q, qdot=qd,
+                     qddot=np.zeros_like(q))
+    idr = inverse_dynamics(pkg, kin)
+    st = SOSettings(mode="deformable")
+
+    def solve(weight: float) -> tuple[dict, object]:
+        res = (Reserve("root_reserve", "coordinate", 1.0, coordinate="root", weight=weight),
+               Reserve("theta_reserve", "coordinate", 1.0, coordinate="theta"))
+        dm = deformable_model(pkg, res, st)
+        return solve_frame_deformable(dm, kin.q[1], kin.qdot[1], idr.generalized_forces[1]), dm
+
+    light, dm = solve(1.0)
+    rows, cols = deformable._free_rows(dm, kin.q[1], kin.qdot[1], mujoco.MjData(dm.som.idm.model))
+    assert rows.tolist() == [dm.som.idm.coordinates.index("root")] and cols.tolist() == [0]
+    heavy, _ = solve(1e4)
+    for r in (light, heavy):
+        assert bool(r["converged"]), r["status"]
+        assert abs(float(r["torque_residual"][rows[0]])) <= st.residual_tol
+        assert abs(float(r["reserve_force"][0])) > 1.0  # it carries the root's moment
+    np.testing.assert_allclose(heavy["activation"], light["activation"], atol=1e-6)
+    np.testing.assert_allclose(heavy["secondary"], light["secondary"], atol=1e-9)
+    assert float(heavy["cost"]) > float(light["cost"])  # the pinned reserve's share counts
+    monkeypatch.setattr(deformable, "_free_rows", lambda *a: (np.zeros(0, int), np.zeros(0, int)))
+    lever, _ = solve(1e4)
+    assert float(np.max(np.abs(lever["activation"] - light["activation"]))) > 1e-3
+
+
 def test_reserve_lean_counts_muscle_crossed_coordinates_only() -> None:
     """The lean that triggers the cold start: reserves on primary coordinates some muscle
     crosses; a residual on a coordinate no muscle crosses (the pelvis) does not count."""
@@ -355,3 +407,36 @@ def test_solve_qp_band_relaxes_rows_to_their_band(solver: str, p: float) -> None
     z, ok, _, _ = solve_qp(som, A, b, s, o, lo, hi, np.zeros(2))
     assert ok
     np.testing.assert_allclose(z, [0.5, 0.5], atol=1e-5)
+
+
+def test_backward_passes_retry_unconverged_frames_from_their_successor() -> None:
+    """Unconverged frames before a converged one are solved again warm from it, pass after
+    pass backwards; the better result is kept, each frame is retried once, and a frame
+    whose retry is worse keeps its own result."""
+    from readysim_mj.so.deformable import _backward
+
+    def res(ok: bool, cost: float, tag: float) -> dict:
+        return {"converged": np.bool_(ok), "cost": np.float64(cost), "status": np.array(
+                "converged" if ok else "time budget"), "secondary": np.array([tag]),
+                "activation": np.array([tag]), "reserve_control": np.zeros(1),
+                "muscle_force": np.zeros(1)}
+
+    frames = [{"q": np.array([float(i)])} for i in range(6)]
+    results = [res(False, 9.0, 0), res(False, 9.0, 1), res(False, 9.0, 2), res(True, 1.0, 3),
+               res(False, 9.0, 4), res(True, 1.0, 5)]
+    calls: list[list[tuple[int, float]]] = []
+
+    def solve(batch: list[dict], k: int) -> list:
+        calls.append([(int(f["q"][0]), float(f["warm_secondary"][0])) for f in batch])
+        # frame 0's retry does not converge and costs more: its own result stays
+        return [res(int(f["q"][0]) != 0, 1.0 if int(f["q"][0]) else 50.0, 10 + f["q"][0])
+                for f in batch]
+
+    out, replaced = _backward(frames, results, solve)
+    assert calls == [[(2, 3.0), (4, 5.0)], [(1, 12.0)], [(0, 11.0)]]
+    assert replaced.tolist() == [False, True, True, False, True, False]
+    assert [bool(r["converged"]) for r in out] == [False, True, True, True, True, True]
+    assert "backward pass 2" in str(out[1]["status"]) and out[0] is results[0]
+    # nothing to do: a run whose frames all converged (or whose last frame is the only miss)
+    done = [res(True, 1.0, 0), res(False, 9.0, 1)]
+    assert _backward(frames[:2], done, solve)[1].tolist() == [False, False]

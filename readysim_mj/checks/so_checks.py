@@ -428,8 +428,12 @@ def validate_so_healthy(ctx: CheckContext) -> CheckResult:
     inp = _stance_inputs(pkg, root / f"{LENHART_TRIAL}.trc", root / f"{LENHART_TRIAL}_ext_loads.xml",
                          "calcn_r", 4 if ctx.quick else None, step)
     budget = ctx.options.get("frame_cpu_limit_s")
+    # two chains of the stance (a fixed cut, whatever the workers): one chain of 32 frames and
+    # one of 2 left a 2-worker pool serial
+    chunk = int(ctx.options.get("chunk", max(1, -(-inp["kin"].n // 2))))
     settings = SOSettings(mode="deformable", executor=str(ctx.options.get("executor", "serial")),
                           workers=int(ctx.options["workers"]) if "workers" in ctx.options else None,
+                          chunk=chunk,
                           **({} if budget is None else {"frame_cpu_limit_s": float(budget)}))
     t_so = time.perf_counter()
     so = static_optimization(pkg, inp["kin"], inp["id"], settings)
@@ -473,6 +477,7 @@ def validate_so_healthy(ctx: CheckContext) -> CheckResult:
         "knee_reserve_max_nm": _reserve_peak(so, "knee_flex_r", ok),
         "knee_reserve_max_nm_all_frames": _reserve_peak(so, "knee_flex_r"),
         "iterations_median": float(np.median(so.iterations)),
+        "chunk": chunk,
         "frame_ms_median": float(np.median(so.frame_time_s) * 1e3),
         "cpu_ms_median": float(np.nanmedian(so.cpu_time_s) * 1e3),
         "so_wall_s": so_wall,

@@ -146,9 +146,10 @@ two, else MuJoCo's contact of the model's pairs (every explicit pair).
 from __future__ import annotations
 
 import logging
+import math
 import time as _time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -216,6 +217,7 @@ REDUCED_CALM = 3  # reduced: this many consecutive SLSQP steps with activations 
 #   < tol_activation and the cost by < tol_activation^2 at a feasible iterate end the solve
 #   (measured: SLSQP's own test also wants the constraint violation below its ftol, which the
 #   knee solves' tolerance keeps out of reach: 40 iterations at 3e-4 N m, steps <= 5e-5)
+BACKWARD = True  # deformable_frames: unconverged frames retried warm from a converged successor
 CONDENSE = True  # equilibrate: the QP's secondary rows eliminated through K_ss (see module docs)
 
 
@@ -532,7 +534,7 @@ def solve_frame_deformable(dm: DeformableModel, q: np.ndarray, qdot: np.ndarray,
     qdot = np.asarray(qdot, float)
     nm, nr, ns = len(som.muscle_names), len(som.reserves), len(dm.sec)
     sec, prim = dm.sec, dm.prim_rows
-    rows = np.concatenate([prim, sec])
+    dm_all = dm
     qpos0, _, _, J0 = map_state(idm, q, qdot)
     extra = np.asarray(tau, float) - _static_nc(dm, data, qpos0, J0)  # inertia and external loads
     usable = warm is not None and bool(np.all(np.isfinite(warm["secondary"])))
@@ -546,6 +548,15 @@ def solve_frame_deformable(dm: DeformableModel, q: np.ndarray, qdot: np.ndarray,
     lo_x, hi_x = som.min_control.copy(), som.max_control.copy()
     x = np.clip(x, lo_x, hi_x)
     static = _Static(dm, q)
+    # rows no muscle crosses (the pelvis residuals) are pinned by their own reserves: out of
+    # the optimisation, filled at the solution (``_free_rows``)
+    prim_all = prim
+    free, fcols = _free_rows(dm, q, qdot, data)
+    if free.size:
+        prim = np.array([r for r in prim_all if r not in set(free.tolist())], int)
+        dm = replace(dm, prim_rows=prim)
+        x[nm + fcols] = np.clip(0.0, lo_x[nm + fcols], hi_x[nm + fcols])  # in no constraint now
+    rows = np.concatenate([prim, sec])
     scale = np.where(dm.rot, _LS, 1.0)  # dq -> m
     rscale = np.where(dm.rot, 1.0 / _LS, 1.0)  # secondary residual -> N
     tol_s = np.where(dm.rot, st.eq_tol_torque, st.eq_tol_force)
@@ -616,9 +627,10 @@ def solve_frame_deformable(dm: DeformableModel, q: np.ndarray, qdot: np.ndarray,
             if _start_rank(other) < _start_rank(out):
                 out = other
         qs, x, F, rp, rs, converged, reason, it, cost = out
+        x, rp, cost = _fill_free(som, state(qs), x, F, nm, prim_all, free, fcols, lo_x, hi_x, cost)
         static.eval(qs)
         report = static.report()
-        return _frame_result(dm, x, F, qs, report, rp, rs, converged, reason, it,
+        return _frame_result(dm_all, x, F, qs, report, rp, rs, converged, reason, it,
                              _time.perf_counter() - t0, _time.process_time() - c0, cost)
     S = state(qs)
     F, rp, rs = residual(S, x)
@@ -674,10 +686,62 @@ def solve_frame_deformable(dm: DeformableModel, q: np.ndarray, qdot: np.ndarray,
     except (SolverError, ReadySimError, np.linalg.LinAlgError) as e:
         reason = f"{type(e).__name__}: {e}"
         converged = False
+    x, rp, cost = _fill_free(som, state(qs), x, F, nm, prim_all, free, fcols, lo_x, hi_x, cost)
     static.eval(qs)  # the knee solver's data at the solution, for the loads
     report = static.report()
-    return _frame_result(dm, x, F, qs, report, rp, rs, converged, reason, it,
+    return _frame_result(dm_all, x, F, qs, report, rp, rs, converged, reason, it,
                          _time.perf_counter() - t0, _time.process_time() - c0, cost)
+
+
+def _free_rows(dm: DeformableModel, q: np.ndarray, qdot: np.ndarray,
+               data: Any) -> tuple[np.ndarray, np.ndarray]:
+    """(primary rows that no muscle crosses and that reserves of their own act on, those
+    reserves' indices). No activation changes such a row (the pelvis free joint: a muscle's
+    forces are internal), so its reserves are pinned by its own balance; left in the
+    optimisation they are a lever on the knee (the displaced shank's gravity moves the pelvis
+    rows by a fraction of a N m, which a 100 N residual squares into cost: measured at 1.725 s
+    of lenhart2015 overground_17, an optimum paying 1.47 more in activations, a hamstring
+    against the vasti, to lower that cost by 5.8). Judged at the frame's kinematics: the
+    tendon Jacobian's columns of a root joint vanish identically."""
+    from readysim_mj.so.inverse_dynamics import map_state
+    from readysim_mj.so.problem import frame_matrices
+
+    som, prim = dm.som, dm.prim_rows
+    qpos, qvel, _, J = map_state(som.idm, q, qdot)
+    mats = frame_matrices(som, data, qpos, qvel, J)
+    D, G = mats["dLdq"], mats["G"]
+    if G.shape[1] == 0 or prim.size == 0:
+        return np.zeros(0, int), np.zeros(0, int)
+    crossed = np.any(np.abs(D[:, prim]) > 1e-6, axis=0) if D.shape[0] else np.zeros(prim.size, bool)
+    cand = prim[~crossed]
+    on = np.abs(G) > 0
+    others = np.ones(G.shape[0], bool)
+    others[cand] = False
+    cols = np.flatnonzero(on[cand].any(axis=0) & ~on[others].any(axis=0))
+    rows = np.array([r for r in cand if on[r, cols].any()], int)
+    return rows, cols
+
+
+def _fill_free(som: Any, S: Mapping[str, Any], x: np.ndarray, F: np.ndarray, nm: int, prim: np.ndarray,
+               free: np.ndarray, fcols: np.ndarray, lo_x: np.ndarray, hi_x: np.ndarray,
+               cost: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """Controls x with the free rows' reserves (``_free_rows``) set by those rows' balance at
+    the state S (least squares, within their bounds), the primary residual over every primary
+    row ``prim`` and the cost with their share added."""
+    from readysim_mj.so.problem import _weights
+
+    mats = S["mats"]
+    G = mats["G"]
+    T = S["tau"] + S["D"].T @ F
+    x = np.asarray(x, float).copy()
+    if free.size:
+        sol = np.linalg.lstsq(G[np.ix_(free, fcols)], T[free], rcond=None)[0]
+        x[nm + fcols] = np.clip(sol, lo_x[nm + fcols], hi_x[nm + fcols])
+        s_, o_ = _weights(som, mats["F1"], mats["P"])
+        j = nm + fcols
+        cost = float(cost) + float(np.sum(np.abs(s_[j] * x[j] + o_[j]) ** som.settings.exponent))
+    rp = G[prim] @ x[nm:] - T[prim]
+    return x, rp, cost
 
 
 def _reserve_lean(S: Mapping[str, Any], x: np.ndarray, nm: int, prim: np.ndarray) -> float:
@@ -1346,17 +1410,66 @@ def deformable_frame(state: tuple[Any, Any], frame: Mapping[str, np.ndarray],
     """One frame of the task, warm-started from its predecessor (its best iterate when it did
     not converge)."""
     dm, data = state
+    if warm is None and "warm_secondary" in frame:  # a backward pass's start (``_backward``)
+        warm = {k[5:]: frame[k] for k in frame if k.startswith("warm_")}
     return solve_frame_deformable(dm, frame["q"], frame["qdot"], frame["tau"], warm, data)
+
+
+_WARM_KEYS = ("secondary", "activation", "reserve_control", "muscle_force")
+
+
+def _result_rank(r: Mapping[str, Any] | None) -> tuple[int, float]:
+    """``_start_rank`` of a frame's result dict (None: a failed frame, last)."""
+    if r is None:
+        return (3, math.inf)
+    cost = float(r["cost"])
+    return _start_rank((None, None, None, None, None, bool(r["converged"]), str(r["status"]),
+                        0, cost if math.isfinite(cost) else math.inf))
+
+
+def _backward(frames: Sequence[Mapping[str, np.ndarray]], results: list[Any],
+              solve: Any) -> tuple[list[Any], np.ndarray]:
+    """Backward passes over a finished run (``BACKWARD``): every unconverged frame whose
+    successor converged is solved again, warm-started from that successor; the better of the
+    two results is kept (``_start_rank``), and a frame so improved makes its predecessor a
+    candidate of the next pass. Each frame is retried at most once. ``solve(list of frame
+    dicts with warm_* entries, pass number)`` returns their results (None: failed), so a
+    pass runs on the same executor as the run. Measured on lenhart2015 overground_17 (34
+    stance frames): the chain's first frames (heel strike, cold) run out of their CPU budget
+    while the frame after them, warm, converges; frame 1.345 s warm from 1.365 s converged in
+    29 s CPU. Returns the results and which frames a pass replaced."""
+    results = list(results)
+    replaced = np.zeros(len(results), bool)
+    tried: set[int] = set()
+    k = 0
+    while True:
+        cand = [i for i in range(len(results) - 1)
+                if i not in tried and results[i] is not None and not bool(results[i]["converged"])
+                and results[i + 1] is not None and bool(results[i + 1]["converged"])]
+        if not cand:
+            return results, replaced
+        k += 1
+        tried.update(cand)
+        batch = [{**frames[i], **{f"warm_{n}": np.asarray(results[i + 1][n]) for n in _WARM_KEYS}}
+                 for i in cand]
+        for i, r in zip(cand, solve(batch, k), strict=True):
+            if r is not None and _result_rank(r) < _result_rank(results[i]):
+                r = dict(r)
+                r["status"] = np.array(f"{r['status']} (backward pass {k}: warm from the next "
+                                       f"frame)"[:300])
+                results[i] = r
+                replaced[i] = True
 
 
 def deformable_frames(pkg: Any, kin: Any, id_result: Any, reserves: Sequence[Any] | None,
                       settings: Any, *, out_dir: str | Path | None = None, resume: bool = False,
                       progress: bool = False, chunk: int | None = None) -> tuple[Any, Any]:
-    """Run every frame through ``run_frames`` (settings.executor/workers) and return
-    (FrameRun, DeformableModel). A package without a path on disk runs serially in this
+    """Run every frame through ``run_frames`` (settings.executor/workers/chunk; ``chunk``
+    given here wins) and return (FrameRun, DeformableModel). A package without a path on disk runs serially in this
     process (a pool's workers load the package from its path)."""
     from readysim_mj.parallel import FrameRun, run_frames
 
+    chunk = getattr(settings, "chunk", None) if chunk is None else chunk
     frames = [{"q": kin.q[i], "qdot": kin.qdot[i], "tau": id_result.generalized_forces[i]}
               for i in range(kin.n)]
     path = getattr(pkg, "path", None)
@@ -1365,6 +1478,18 @@ def deformable_frames(pkg: Any, kin: Any, id_result: Any, reserves: Sequence[Any
         run = run_frames(task, frames, executor=settings.executor, workers=settings.workers,
                          out_dir=out_dir, resume=resume, progress=progress, chunk=chunk)
         dm = deformable_model(pkg, reserves, settings)
+        if BACKWARD:
+            def solve(batch: list[dict[str, np.ndarray]], k: int) -> tuple[Any, ...]:
+                # one chunk per frame (each carries its own start); checkpointed beside the run
+                sub = None if out_dir is None else Path(out_dir) / f"backward_{k}"
+                return run_frames(task, batch, executor=settings.executor,
+                                  workers=settings.workers, out_dir=sub, resume=resume,
+                                  progress=progress, chunk=1).results
+
+            t0 = _time.perf_counter()
+            res, rep = _backward(frames, list(run.results), solve)
+            run = replace(run, results=tuple(res), wall_s=run.wall_s + _time.perf_counter() - t0,
+                          computed=run.computed | rep)
         return run, dm
     if settings.executor != "serial":
         raise ReadySimError("a package held only in memory runs serially; save it (a path with "
@@ -1379,6 +1504,9 @@ def deformable_frames(pkg: Any, kin: Any, id_result: Any, reserves: Sequence[Any
     for i, fr in enumerate(frames):
         warm = results[-1] if results and i % ch else None
         results.append(deformable_frame((dm, data), fr, warm))
+    if BACKWARD:
+        results = _backward(frames, results,
+                            lambda batch, k: [deformable_frame((dm, data), f, None) for f in batch])[0]
     run = FrameRun(results=tuple(results), failed={}, computed=np.ones(len(frames), bool),
                    retried_chunks=(), executor="serial", chunk=ch, workers=1,
                    wall_s=_time.perf_counter() - t0)

@@ -161,7 +161,9 @@ class SOSettings:
     of the marker fit's penetrations) or 'kinematics' (the given q); frame_cpu_limit_s: a
     deformable frame that has used this much process CPU time stops and returns its best
     iterate flagged unconverged ("time budget", None: no limit), so one hard frame cannot hold
-    a run for hours."""
+    a run for hours; chunk: consecutive deformable frames per warm-started chain, the unit a
+    worker takes (None: ``readysim_mj.parallel.DEFAULT_CHUNK``); the results depend on it (a
+    chain's first frame starts cold), never on the executor or the worker count."""
 
     cost: str = "activation"
     exponent: float = 2.0
@@ -181,6 +183,7 @@ class SOSettings:
     workers: int | None = None
     cold_start: str = "kinematics"
     frame_cpu_limit_s: float | None = 300.0
+    chunk: int | None = None
 
 
 @dataclass(frozen=True, eq=False)
