@@ -323,11 +323,26 @@ def test_free_rows_are_pinned_by_their_reserves_not_levers(monkeypatch: pytest.M
     light, dm = solve(1.0)
     rows, cols = deformable._free_rows(dm, kin.q[1], kin.qdot[1], mujoco.MjData(dm.som.idm.model))
     assert rows.tolist() == [dm.som.idm.coordinates.index("root")] and cols.tolist() == [0]
+    # a torque on the link against the ground reaches the root row too: the root then stays
+    # in the optimisation (its balance shares that reserve with a muscle-crossed row)
+    shared = deformable_model(pkg, (
+        Reserve("root_reserve", "coordinate", 1.0, coordinate="root"),
+        Reserve("link_torque", "torque", 1.0, body="link", direction=(0.0, 0.0, 1.0))), st)
+    got = deformable._free_rows(shared, kin.q[1], kin.qdot[1], mujoco.MjData(shared.som.idm.model))
+    assert got[0].size == 0 and got[1].size == 0
     heavy, _ = solve(1e4)
     for r in (light, heavy):
         assert bool(r["converged"]), r["status"]
         assert abs(float(r["torque_residual"][rows[0]])) <= st.residual_tol
         assert abs(float(r["reserve_force"][0])) > 1.0  # it carries the root's moment
+    # the pinned reserve is the root's own moment at the solution: the rigid inverse dynamics
+    # at the settled slider (no muscle moves the root; the slider's inertia terms differ by
+    # far less than the tolerance)
+    at = Kinematics(time=t[1:], coordinates=kin.coordinates,
+                    q=np.array([[kin.q[1, 0], kin.q[1, 1], float(light["secondary"][0])]]),
+                    qdot=kin.qdot[1:], qddot=kin.qddot[1:])
+    root_id = float(inverse_dynamics(pkg, at).generalized_forces[0, rows[0]])
+    assert float(light["reserve_force"][0]) == pytest.approx(root_id, abs=2e-3)
     np.testing.assert_allclose(heavy["activation"], light["activation"], atol=1e-6)
     np.testing.assert_allclose(heavy["secondary"], light["secondary"], atol=1e-9)
     assert float(heavy["cost"]) > float(light["cost"])  # the pinned reserve's share counts
@@ -429,14 +444,15 @@ def test_backward_passes_retry_unconverged_frames_from_their_successor() -> None
     def solve(batch: list[dict], k: int) -> list:
         calls.append([(int(f["q"][0]), float(f["warm_secondary"][0])) for f in batch])
         # frame 0's retry does not converge and costs more: its own result stays
-        return [res(int(f["q"][0]) != 0, 1.0 if int(f["q"][0]) else 50.0, 10 + f["q"][0])
-                for f in batch]
+        return ([res(int(f["q"][0]) != 0, 1.0 if int(f["q"][0]) else 50.0, 10 + f["q"][0])
+                 for f in batch], np.array([k != 2 for _ in batch]))
 
-    out, replaced = _backward(frames, results, solve)
+    out, replaced, computed = _backward(frames, results, solve)
     assert calls == [[(2, 3.0), (4, 5.0)], [(1, 12.0)], [(0, 11.0)]]
     assert replaced.tolist() == [False, True, True, False, True, False]
+    assert computed.tolist() == [False, False, True, False, True, False]  # pass 2: reloaded
     assert [bool(r["converged"]) for r in out] == [False, True, True, True, True, True]
-    assert "backward pass 2" in str(out[1]["status"]) and out[0] is results[0]
+    assert str(out[1]["status"]).startswith("backward pass 2") and out[0] is results[0]
     # nothing to do: a run whose frames all converged (or whose last frame is the only miss)
     done = [res(True, 1.0, 0), res(False, 9.0, 1)]
     assert _backward(frames[:2], done, solve)[1].tolist() == [False, False]

@@ -39,16 +39,21 @@ up to 32.5 N m over 1.365-1.565 s with the quadriceps at 0 N, frames reported 'c
 Measured there (serial chain 1.305-1.425 s, 7 frames): 'polished' converges all 7 with the
 quadriceps on from 1.345 s (vastus medialis 183-560 N, knee reserve <= 0.2 N m, PF 0.25-0.80
 BW) at 12-56 s CPU a frame; 'reduced' alone from the chain converges onto the quadriceps-off
-corner (knee reserve 13-32 N m). The QP cost there is dominated by the pelvis residuals (their
+corner (knee reserve 13-32 N m). The QP cost there was dominated by the pelvis residuals (their
 1 N reserves carry the loads' dynamic inconsistency, 50-300 N, and no muscle acts on them), so
 a relative cost test is blind to the muscles: the "flat optimum" an earlier version of these
-notes described (cost within 3e-6 relative) was that. They are also a lever: the gravity of the
+notes described (cost within 3e-6 relative) was that. They were also a lever: the gravity of the
 displaced shank and patella moves the pelvis rows by a fraction of a N m, which a 100 N residual
-squares into cost (measured at 1.725 s: the converged optimum pays 1.47 more in activations,
+squares into cost (measured at 1.725 s: the converged optimum paid 1.47 more in activations,
 the biceps femoris short head against the vasti, TF 5.52 BW, to lower the pelvis residuals'
-cost by 5.8). Giving those reserves no weight (their own rows pin them) was tried; its full
-run had not finished after 47 CPU minutes on one worker (this version's whole run: 1377.7 s
-wall), so it is not in.
+cost by 5.8). So the rows no muscle crosses (pelvis, left leg, trunk, arms on lenhart2015)
+leave the optimisation, their reserves pinned by their own balance at the solution
+(``_free_rows``, ``_fill_free``), as a rigid SO's residuals are: at 1.705-1.745 s, TF 2.3-2.6
+BW instead of 5.05-5.52. (An earlier try gave those reserves zero weight instead; its run only
+looked stuck: the default chunk of 32 frames had given one worker 32 of the 34 frames.)
+The chain's first frames (heel strike, cold started) then run out of their CPU budget while the
+frames after them converge, so ``deformable_frames`` ends with backward passes (``BACKWARD``,
+``_backward``): an unconverged frame whose successor converged is solved again warm from it.
 
 Method 'equilibrate' (``solve_frame_deformable(..., method="equilibrate")``): the
 secondary coordinates are always the knee solver's equilibrium
@@ -147,6 +152,8 @@ from __future__ import annotations
 
 import logging
 import math
+import os
+import shutil
 import time as _time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
@@ -627,11 +634,12 @@ def solve_frame_deformable(dm: DeformableModel, q: np.ndarray, qdot: np.ndarray,
             if _start_rank(other) < _start_rank(out):
                 out = other
         qs, x, F, rp, rs, converged, reason, it, cost = out
+        objective = cost
         x, rp, cost = _fill_free(som, state(qs), x, F, nm, prim_all, free, fcols, lo_x, hi_x, cost)
-        static.eval(qs)
-        report = static.report()
+        converged, reason = _pinned_check(rp, prim_all, free, st.residual_tol, converged, reason)
+        report = static.report()  # state(qs) left the knee data at qs
         return _frame_result(dm_all, x, F, qs, report, rp, rs, converged, reason, it,
-                             _time.perf_counter() - t0, _time.process_time() - c0, cost)
+                             _time.perf_counter() - t0, _time.process_time() - c0, cost, objective)
     S = state(qs)
     F, rp, rs = residual(S, x)
     phi = merit(rp, rs)
@@ -686,11 +694,12 @@ def solve_frame_deformable(dm: DeformableModel, q: np.ndarray, qdot: np.ndarray,
     except (SolverError, ReadySimError, np.linalg.LinAlgError) as e:
         reason = f"{type(e).__name__}: {e}"
         converged = False
+    objective = cost
     x, rp, cost = _fill_free(som, state(qs), x, F, nm, prim_all, free, fcols, lo_x, hi_x, cost)
-    static.eval(qs)  # the knee solver's data at the solution, for the loads
-    report = static.report()
+    converged, reason = _pinned_check(rp, prim_all, free, st.residual_tol, converged, reason)
+    report = static.report()  # state(qs) left the knee solver's data at the solution
     return _frame_result(dm_all, x, F, qs, report, rp, rs, converged, reason, it,
-                         _time.perf_counter() - t0, _time.process_time() - c0, cost)
+                         _time.perf_counter() - t0, _time.process_time() - c0, cost, objective)
 
 
 def _free_rows(dm: DeformableModel, q: np.ndarray, qdot: np.ndarray,
@@ -718,7 +727,12 @@ def _free_rows(dm: DeformableModel, q: np.ndarray, qdot: np.ndarray,
     others = np.ones(G.shape[0], bool)
     others[cand] = False
     cols = np.flatnonzero(on[cand].any(axis=0) & ~on[others].any(axis=0))
-    rows = np.array([r for r in cand if on[r, cols].any()], int)
+    mine = np.zeros(G.shape[1], bool)
+    mine[cols] = True
+    # a row some shared reserve acts on (a point force on the femur reaches the pelvis rows
+    # too) stays in the optimisation, as do that shared reserve's rows
+    rows = np.array([r for r in cand if on[r].any() and not (on[r] & ~mine).any()], int)
+    cols = np.flatnonzero(on[rows].any(axis=0)) if rows.size else np.zeros(0, int)
     return rows, cols
 
 
@@ -735,13 +749,28 @@ def _fill_free(som: Any, S: Mapping[str, Any], x: np.ndarray, F: np.ndarray, nm:
     T = S["tau"] + S["D"].T @ F
     x = np.asarray(x, float).copy()
     if free.size:
-        sol = np.linalg.lstsq(G[np.ix_(free, fcols)], T[free], rcond=None)[0]
-        x[nm + fcols] = np.clip(sol, lo_x[nm + fcols], hi_x[nm + fcols])
         s_, o_ = _weights(som, mats["F1"], mats["P"])
         j = nm + fcols
-        cost = float(cost) + float(np.sum(np.abs(s_[j] * x[j] + o_[j]) ** som.settings.exponent))
+        p = som.settings.exponent
+        before = float(np.sum(np.abs(s_[j] * x[j] + o_[j]) ** p))  # in the loop's cost already
+        sol = np.linalg.lstsq(G[np.ix_(free, fcols)], T[free], rcond=None)[0]
+        x[j] = np.clip(sol, lo_x[j], hi_x[j])
+        cost = float(cost) - before + float(np.sum(np.abs(s_[j] * x[j] + o_[j]) ** p))
     rp = G[prim] @ x[nm:] - T[prim]
     return x, rp, cost
+
+
+def _pinned_check(rp: np.ndarray, prim: np.ndarray, free: np.ndarray, tol: float,
+                  converged: bool, reason: str) -> tuple[bool, str]:
+    """A frame whose pinned rows miss their balance (a reserve at its bound, fewer reserves
+    than rows) is not converged, whatever its loop said."""
+    if not free.size:
+        return converged, reason
+    miss = float(np.max(np.abs(rp[np.isin(prim, free)]), initial=0.0))
+    if miss <= tol:
+        return converged, reason
+    return False, (f"rows no muscle crosses unbalanced by {miss:.3g} (their reserves at a bound "
+                   f"or too few); {reason}")
 
 
 def _reserve_lean(S: Mapping[str, Any], x: np.ndarray, nm: int, prim: np.ndarray) -> float:
@@ -1343,7 +1372,9 @@ def _trust_loop(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, qs: np.nd
 def _frame_result(dm: DeformableModel, x: np.ndarray, F: np.ndarray, qs: np.ndarray,
                   report: Mapping[str, Any], rp: np.ndarray, rs: np.ndarray, converged: bool,
                   reason: str, it: int, wall: float, cpu: float,
-                  cost: float) -> dict[str, np.ndarray]:
+                  cost: float, objective: float | None = None) -> dict[str, np.ndarray]:
+    """The frame's arrays; cost: the whole SO cost (pinned reserves included), objective: what
+    the frame's optimisation minimised (without them; ``_result_rank`` compares it)."""
     som = dm.som
     nm, nc = len(som.muscle_names), som.idm.nc
     resid = np.zeros(nc)
@@ -1373,7 +1404,9 @@ def _frame_result(dm: DeformableModel, x: np.ndarray, F: np.ndarray, qs: np.ndar
     return {
         "activation": a, "muscle_force": np.asarray(F, float), "reserve_control": x[nm:],
         "reserve_force": x[nm:] * np.array([r.optimal_force for r in som.reserves]),
-        "torque_residual": resid, "cost": np.float64(cost), "converged": np.bool_(converged),
+        "torque_residual": resid, "cost": np.float64(cost),
+        "objective": np.float64(cost if objective is None else objective),
+        "converged": np.bool_(converged),
         "solve_s": np.float64(wall), "cpu_s": np.float64(cpu), "iterations": np.int64(it),
         "secondary": np.asarray(qs, float), "secondary_residual": np.asarray(rs, float),
         "ligament_force": lig,
@@ -1408,7 +1441,8 @@ def deformable_init(package_path: str, reserves: Sequence[Any] | None, settings:
 def deformable_frame(state: tuple[Any, Any], frame: Mapping[str, np.ndarray],
                      warm: Mapping[str, np.ndarray] | None) -> dict[str, np.ndarray]:
     """One frame of the task, warm-started from its predecessor (its best iterate when it did
-    not converge)."""
+    not converge), or, without one, from the frame's own ``warm_*`` entries (secondary,
+    activation, reserve_control, muscle_force: a backward pass's start)."""
     dm, data = state
     if warm is None and "warm_secondary" in frame:  # a backward pass's start (``_backward``)
         warm = {k[5:]: frame[k] for k in frame if k.startswith("warm_")}
@@ -1422,24 +1456,28 @@ def _result_rank(r: Mapping[str, Any] | None) -> tuple[int, float]:
     """``_start_rank`` of a frame's result dict (None: a failed frame, last)."""
     if r is None:
         return (3, math.inf)
-    cost = float(r["cost"])
+    cost = float(r["objective"] if "objective" in r else r["cost"])
     return _start_rank((None, None, None, None, None, bool(r["converged"]), str(r["status"]),
                         0, cost if math.isfinite(cost) else math.inf))
 
 
 def _backward(frames: Sequence[Mapping[str, np.ndarray]], results: list[Any],
               solve: Any) -> tuple[list[Any], np.ndarray]:
-    """Backward passes over a finished run (``BACKWARD``): every unconverged frame whose
-    successor converged is solved again, warm-started from that successor; the better of the
-    two results is kept (``_start_rank``), and a frame so improved makes its predecessor a
+    """Backward passes over a finished run (``BACKWARD``): every unconverged frame (not a
+    failed one) whose successor converged is solved again, warm-started from that successor;
+    the better of the two results is kept (``_result_rank``: converged, then feasible, then
+    the lower objective), and a frame that so became converged makes its predecessor a
     candidate of the next pass. Each frame is retried at most once. ``solve(list of frame
-    dicts with warm_* entries, pass number)`` returns their results (None: failed), so a
-    pass runs on the same executor as the run. Measured on lenhart2015 overground_17 (34
+    dicts with warm_* entries, pass number)`` returns (their results, None for a failed one;
+    which of them were computed in this call), so a pass runs on the run's executor. A
+    replaced frame's solve_s/cpu_s are its retry's. Measured on lenhart2015 overground_17 (34
     stance frames): the chain's first frames (heel strike, cold) run out of their CPU budget
     while the frame after them, warm, converges; frame 1.345 s warm from 1.365 s converged in
-    29 s CPU. Returns the results and which frames a pass replaced."""
+    29 s CPU. Returns the results, which frames a pass replaced, and which of those were
+    computed in this call (not reloaded from a pass's checkpoints)."""
     results = list(results)
     replaced = np.zeros(len(results), bool)
+    computed = np.zeros(len(results), bool)
     tried: set[int] = set()
     k = 0
     while True:
@@ -1447,29 +1485,37 @@ def _backward(frames: Sequence[Mapping[str, np.ndarray]], results: list[Any],
                 if i not in tried and results[i] is not None and not bool(results[i]["converged"])
                 and results[i + 1] is not None and bool(results[i + 1]["converged"])]
         if not cand:
-            return results, replaced
+            return results, replaced, computed
         k += 1
         tried.update(cand)
         batch = [{**frames[i], **{f"warm_{n}": np.asarray(results[i + 1][n]) for n in _WARM_KEYS}}
                  for i in cand]
-        for i, r in zip(cand, solve(batch, k), strict=True):
+        got, fresh = solve(batch, k)
+        for i, r, c in zip(cand, got, fresh, strict=True):
             if r is not None and _result_rank(r) < _result_rank(results[i]):
                 r = dict(r)
-                r["status"] = np.array(f"{r['status']} (backward pass {k}: warm from the next "
-                                       f"frame)"[:300])
+                r["status"] = np.array(f"backward pass {k}, warm from the next frame: "
+                                       f"{r['status']}"[:300])
                 results[i] = r
                 replaced[i] = True
+                computed[i] = bool(c)
 
 
 def deformable_frames(pkg: Any, kin: Any, id_result: Any, reserves: Sequence[Any] | None,
                       settings: Any, *, out_dir: str | Path | None = None, resume: bool = False,
                       progress: bool = False, chunk: int | None = None) -> tuple[Any, Any]:
     """Run every frame through ``run_frames`` (settings.executor/workers/chunk; ``chunk``
-    given here wins) and return (FrameRun, DeformableModel). A package without a path on disk runs serially in this
+    given here wins), then the backward passes (``_backward``; their checkpoints in
+    ``out_dir/backward_K_DIGEST``), and return (FrameRun, DeformableModel). A package without a path on disk runs serially in this
     process (a pool's workers load the package from its path)."""
-    from readysim_mj.parallel import FrameRun, run_frames
+    from readysim_mj.parallel import FrameRun, _digest, run_frames
 
     chunk = getattr(settings, "chunk", None) if chunk is None else chunk
+    if chunk is not None and int(chunk) < 1:
+        raise ReadySimError(f"chunk must be >= 1 frame, got {chunk}")
+    if out_dir is not None and not resume:  # a former run's backward passes are not this one's
+        for old in Path(out_dir).glob("backward_*"):
+            shutil.rmtree(old, ignore_errors=True)
     frames = [{"q": kin.q[i], "qdot": kin.qdot[i], "tau": id_result.generalized_forces[i]}
               for i in range(kin.n)]
     path = getattr(pkg, "path", None)
@@ -1479,17 +1525,21 @@ def deformable_frames(pkg: Any, kin: Any, id_result: Any, reserves: Sequence[Any
                          out_dir=out_dir, resume=resume, progress=progress, chunk=chunk)
         dm = deformable_model(pkg, reserves, settings)
         if BACKWARD:
-            def solve(batch: list[dict[str, np.ndarray]], k: int) -> tuple[Any, ...]:
-                # one chunk per frame (each carries its own start); checkpointed beside the run
-                sub = None if out_dir is None else Path(out_dir) / f"backward_{k}"
-                return run_frames(task, batch, executor=settings.executor,
-                                  workers=settings.workers, out_dir=sub, resume=resume,
-                                  progress=progress, chunk=1).results
+            def solve(batch: list[dict[str, np.ndarray]], k: int) -> tuple[Any, Any]:
+                # one chunk per frame (each carries its own start); checkpointed beside the
+                # run in a folder named by the pass and its inputs, so a resume reloads only
+                # the pass it would compute again
+                sub = (None if out_dir is None else
+                       Path(out_dir) / f"backward_{k}_{_digest(batch)[:12]}")
+                w = min(int(settings.workers or (os.cpu_count() or 1)), len(batch))
+                r = run_frames(task, batch, executor=settings.executor, workers=w,
+                               out_dir=sub, resume=resume, progress=progress, chunk=1)
+                return r.results, r.computed
 
             t0 = _time.perf_counter()
-            res, rep = _backward(frames, list(run.results), solve)
+            res, rep, comp = _backward(frames, list(run.results), solve)
             run = replace(run, results=tuple(res), wall_s=run.wall_s + _time.perf_counter() - t0,
-                          computed=run.computed | rep)
+                          computed=np.where(rep, comp, run.computed))
         return run, dm
     if settings.executor != "serial":
         raise ReadySimError("a package held only in memory runs serially; save it (a path with "
@@ -1505,8 +1555,8 @@ def deformable_frames(pkg: Any, kin: Any, id_result: Any, reserves: Sequence[Any
         warm = results[-1] if results and i % ch else None
         results.append(deformable_frame((dm, data), fr, warm))
     if BACKWARD:
-        results = _backward(frames, results,
-                            lambda batch, k: [deformable_frame((dm, data), f, None) for f in batch])[0]
+        results = _backward(frames, results, lambda batch, k: (
+            [deformable_frame((dm, data), f, None) for f in batch], np.ones(len(batch), bool)))[0]
     run = FrameRun(results=tuple(results), failed={}, computed=np.ones(len(frames), bool),
                    retried_chunks=(), executor="serial", chunk=ch, workers=1,
                    wall_s=_time.perf_counter() - t0)
