@@ -456,3 +456,47 @@ def test_backward_passes_retry_unconverged_frames_from_their_successor() -> None
     # nothing to do: a run whose frames all converged (or whose last frame is the only miss)
     done = [res(True, 1.0, 0), res(False, 9.0, 1)]
     assert _backward(frames[:2], done, solve)[1].tolist() == [False, False]
+
+
+def test_deformable_frames_backward_pass_checkpoints_and_resumes(tmp_path: Path,
+                                                                 monkeypatch: pytest.MonkeyPatch) -> None:
+    """On a package on disk (the run_frames path): a frame that does not converge from its
+    cold start is retried warm from its converged successor and replaced; the pass's
+    checkpoints sit in out_dir/backward_*; a resumed run reloads everything and gives the same
+    arrays; a fresh run into the same folder clears a former run's pass folders."""
+    import readysim_mj.so.deformable as deformable
+    from readysim_mj.mjcf.package import load_package, write_package
+
+    src = _slider_pendulum()
+    pkg = load_package(write_package(src.spec, src.meta, tmp_path / "pkg"))
+    kin = _kin(3)
+    idr = inverse_dynamics(pkg, kin)
+    st = SOSettings(mode="deformable", chunk=2)  # frame 2 starts a chain of its own, cold
+    real = deformable.solve_frame_deformable
+
+    def cold_fails(dm, q, qdot, tau, warm=None, data=None, **kw):  # type: ignore[no-untyped-def]
+        r = dict(real(dm, q, qdot, tau, warm, data, **kw))
+        if warm is None and q[0] > 0.4:  # frame 2 (theta 0.45) from cold: flagged unconverged
+            r["converged"], r["status"] = np.bool_(False), np.array("time budget (test)")
+        return r
+
+    monkeypatch.setattr(deformable, "solve_frame_deformable", cold_fails)
+    out = tmp_path / "run"
+    run, _ = deformable.deformable_frames(pkg, kin, idr, None, st, out_dir=out)
+    assert [bool(r["converged"]) for r in run.results] == [True, True, False]  # no successor
+    kin2 = _kin(4)  # now frame 2 has a converged successor (frame 3, warm from 2's result)
+    kin2 = Kinematics(time=kin2.time, coordinates=kin2.coordinates,
+                      q=kin2.q[[0, 1, 3, 2]], qdot=kin2.qdot, qddot=kin2.qddot)
+    idr2 = inverse_dynamics(pkg, kin2)
+    run2, _ = deformable.deformable_frames(pkg, kin2, idr2, None, st, out_dir=out)
+    assert [bool(r["converged"]) for r in run2.results] == [True, True, True, True]
+    assert str(run2.results[2]["status"]).startswith("backward pass 1")
+    passes = sorted(p.name for p in out.glob("backward_*"))
+    assert len(passes) == 1 and bool(run2.computed[2])
+    again, _ = deformable.deformable_frames(pkg, kin2, idr2, None, st, out_dir=out, resume=True)
+    assert not again.computed.any()
+    for a, b in zip(again.results, run2.results, strict=True):
+        np.testing.assert_array_equal(a["activation"], b["activation"])
+        assert str(a["status"]) == str(b["status"])
+    deformable.deformable_frames(pkg, kin, idr, None, st, out_dir=out)
+    assert not list(out.glob("backward_*"))
