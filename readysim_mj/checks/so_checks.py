@@ -428,9 +428,12 @@ def validate_so_healthy(ctx: CheckContext) -> CheckResult:
     inp = _stance_inputs(pkg, root / f"{LENHART_TRIAL}.trc", root / f"{LENHART_TRIAL}_ext_loads.xml",
                          "calcn_r", 4 if ctx.quick else None, step)
     budget = ctx.options.get("frame_cpu_limit_s")
-    # two chains of the stance (a fixed cut, whatever the workers): one chain of 32 frames and
-    # one of 2 left a 2-worker pool serial
-    chunk = int(ctx.options.get("chunk", max(1, -(-inp["kin"].n // 2))))
+    # the chain length (frames per warm-started chain, the parallel unit): the package default
+    # (32) by default. Two chains of 17 would keep a 2-worker pool busy, but measured with
+    # the cold start at 1.605 s the second chain converged its first two frames with the
+    # quadriceps off and then failed 1.645-1.685 s on their CPU budget (the 32-frame chain,
+    # quadriceps on there, converged 1.605-1.645 s in 2-22 s CPU each)
+    chunk = int(ctx.options["chunk"]) if "chunk" in ctx.options else None
     settings = SOSettings(mode="deformable", executor=str(ctx.options.get("executor", "serial")),
                           workers=int(ctx.options["workers"]) if "workers" in ctx.options else None,
                           chunk=chunk,
