@@ -419,6 +419,7 @@ def _group_peak(so: Any, prefix: str) -> float | None:
 def validate_so_healthy(ctx: CheckContext) -> CheckResult:
     """Deformable-knee static optimization over the right stance of lenhart2015 overground_17:
     IK (run_ik), 6 Hz kinematics, inverse dynamics with the force plates, deformable SO."""
+    from readysim_mj.parallel import DEFAULT_CHUNK
     from readysim_mj.so import SOSettings, static_optimization
 
     t_start = time.perf_counter()
@@ -480,7 +481,7 @@ def validate_so_healthy(ctx: CheckContext) -> CheckResult:
         "knee_reserve_max_nm": _reserve_peak(so, "knee_flex_r", ok),
         "knee_reserve_max_nm_all_frames": _reserve_peak(so, "knee_flex_r"),
         "iterations_median": float(np.median(so.iterations)),
-        "chunk": chunk,
+        "chunk": chunk if chunk is not None else DEFAULT_CHUNK,
         "frame_ms_median": float(np.median(so.frame_time_s) * 1e3),
         "cpu_ms_median": float(np.nanmedian(so.cpu_time_s) * 1e3),
         "so_wall_s": so_wall,
