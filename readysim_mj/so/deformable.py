@@ -560,7 +560,7 @@ def solve_frame_deformable(dm: DeformableModel, q: np.ndarray, qdot: np.ndarray,
     prim_all = prim
     free, fcols = _free_rows(dm, q, qdot, data)
     if free.size:
-        prim = np.array([r for r in prim_all if r not in set(free.tolist())], int)
+        prim = prim_all[~np.isin(prim_all, free)]
         dm = replace(dm, prim_rows=prim)
         x[nm + fcols] = np.clip(0.0, lo_x[nm + fcols], hi_x[nm + fcols])  # in no constraint now
     rows = np.concatenate([prim, sec])
@@ -600,6 +600,16 @@ def solve_frame_deformable(dm: DeformableModel, q: np.ndarray, qdot: np.ndarray,
         mats = frame_matrices(som, tdata, qpos, qvel, J)
         return z[:nm] * mats["F1"] + mats["P"]
 
+    def finish(qs_: np.ndarray, x_: np.ndarray, F_: np.ndarray, rp_: np.ndarray, rs_: np.ndarray,
+               converged_: bool, reason_: str, it_: int, cost_: float) -> dict[str, np.ndarray]:
+        """The frame's result: the pinned reserves filled and checked at the solution."""
+        x_, rp_, whole = _fill_free(som, state(qs_), x_, F_, nm, prim_all, free, fcols, lo_x, hi_x,
+                                    cost_)
+        converged_, reason_ = _pinned_check(rp_, prim_all, free, st.residual_tol, converged_, reason_)
+        report = static.report()  # state(qs_) left the knee solver's data at the solution
+        return _frame_result(dm_all, x_, F_, qs_, report, rp_, rs_, converged_, reason_, it_,
+                             _time.perf_counter() - t0, _time.process_time() - c0, whole, cost_)
+
     if method in ("equilibrate", "trust", "reduced", "polished"):
         loop = {"equilibrate": _equilibrate_loop, "trust": _trust_loop,
                 "reduced": _reduced_loop, "polished": _polished_loop}[method]
@@ -633,13 +643,7 @@ def solve_frame_deformable(dm: DeformableModel, q: np.ndarray, qdot: np.ndarray,
             other = attempt(cold_qs, np.clip(np.zeros(nx), lo_x, hi_x), False)
             if _start_rank(other) < _start_rank(out):
                 out = other
-        qs, x, F, rp, rs, converged, reason, it, cost = out
-        objective = cost
-        x, rp, cost = _fill_free(som, state(qs), x, F, nm, prim_all, free, fcols, lo_x, hi_x, cost)
-        converged, reason = _pinned_check(rp, prim_all, free, st.residual_tol, converged, reason)
-        report = static.report()  # state(qs) left the knee data at qs
-        return _frame_result(dm_all, x, F, qs, report, rp, rs, converged, reason, it,
-                             _time.perf_counter() - t0, _time.process_time() - c0, cost, objective)
+        return finish(*out)
     S = state(qs)
     F, rp, rs = residual(S, x)
     phi = merit(rp, rs)
@@ -694,12 +698,7 @@ def solve_frame_deformable(dm: DeformableModel, q: np.ndarray, qdot: np.ndarray,
     except (SolverError, ReadySimError, np.linalg.LinAlgError) as e:
         reason = f"{type(e).__name__}: {e}"
         converged = False
-    objective = cost
-    x, rp, cost = _fill_free(som, state(qs), x, F, nm, prim_all, free, fcols, lo_x, hi_x, cost)
-    converged, reason = _pinned_check(rp, prim_all, free, st.residual_tol, converged, reason)
-    report = static.report()  # state(qs) left the knee solver's data at the solution
-    return _frame_result(dm_all, x, F, qs, report, rp, rs, converged, reason, it,
-                         _time.perf_counter() - t0, _time.process_time() - c0, cost, objective)
+    return finish(qs, x, F, rp, rs, converged, reason, it, cost)
 
 
 def _free_rows(dm: DeformableModel, q: np.ndarray, qdot: np.ndarray,
@@ -1462,7 +1461,7 @@ def _result_rank(r: Mapping[str, Any] | None) -> tuple[int, float]:
 
 
 def _backward(frames: Sequence[Mapping[str, np.ndarray]], results: list[Any],
-              solve: Any) -> tuple[list[Any], np.ndarray]:
+              solve: Any) -> tuple[list[Any], np.ndarray, np.ndarray]:
     """Backward passes over a finished run (``BACKWARD``): every unconverged frame (not a
     failed one) whose successor converged is solved again, warm-started from that successor;
     the better of the two results is kept (``_result_rank``: converged, then feasible, then
@@ -1506,8 +1505,9 @@ def deformable_frames(pkg: Any, kin: Any, id_result: Any, reserves: Sequence[Any
                       progress: bool = False, chunk: int | None = None) -> tuple[Any, Any]:
     """Run every frame through ``run_frames`` (settings.executor/workers/chunk; ``chunk``
     given here wins), then the backward passes (``_backward``; their checkpoints in
-    ``out_dir/backward_K_DIGEST``), and return (FrameRun, DeformableModel). A package without a path on disk runs serially in this
-    process (a pool's workers load the package from its path)."""
+    ``out_dir/backward_K_DIGEST``), and return (FrameRun, DeformableModel). A package
+    without a path on disk runs serially in this process (a pool's workers load the package
+    from its path)."""
     from readysim_mj.parallel import FrameRun, _digest, run_frames
 
     chunk = getattr(settings, "chunk", None) if chunk is None else chunk
