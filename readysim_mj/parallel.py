@@ -7,8 +7,8 @@ is a plain dict of numpy arrays; ``warm`` is the previous frame's result (same k
 or None for a cold start; the result is a dict of numpy arrays/scalars.
 
 Warm starts and determinism. The frames are cut into chunks of ``chunk`` consecutive frames
-(a fixed size, :data:`DEFAULT_CHUNK` unless given, never derived from the executor or the
-worker count). A chunk's first frame always starts cold (``warm=None``); every other frame
+(a fixed size, :data:`DEFAULT_CHUNK` unless given, or the chunks' lengths in order, never
+derived from the executor or the worker count). A chunk's first frame always starts cold (``warm=None``); every other frame
 starts from the result of the frame before it; a frame whose predecessor failed starts cold.
 Chunks are the unit handed to a worker. So, for a frame function that is a pure function of
 ``(frame, warm)``, the results are identical bit for bit whatever the executor, the number
@@ -117,8 +117,8 @@ class FrameRun:
 
     results: per frame, its result dict, or None where the frame failed; failed: frame ->
     reason; computed (n,) bool: computed in this call (False: reloaded from a checkpoint or
-    failed); retried_chunks: chunks re-run after a worker died; executor, chunk, workers: how
-    it ran; wall_s: s; out_dir: the checkpoint folder (None when temporary).
+    failed); retried_chunks: chunks re-run after a worker died; executor, chunk (frames per
+    chunk, or the chunks' lengths), workers: how it ran; wall_s: s; out_dir: the checkpoint folder (None when temporary).
     """
 
     results: tuple[Result | None, ...]
@@ -126,7 +126,7 @@ class FrameRun:
     computed: np.ndarray
     retried_chunks: tuple[int, ...]
     executor: str
-    chunk: int
+    chunk: int | list[int]
     workers: int
     wall_s: float
     out_dir: Path | None = None
@@ -580,10 +580,13 @@ def run_frames(
     out_dir: str | Path | None = None,
     resume: bool = False,
     retries: int = 1,
-    chunk: int | None = None,
+    chunk: int | Sequence[int] | None = None,
     progress: bool = True,
 ) -> FrameRun:
     """Run ``task`` on every frame; see the module docstring for chunks, checkpoints, retries.
+
+    chunk: frames per chunk (None: :data:`DEFAULT_CHUNK`), or a sequence of chunk lengths
+    (each >= 1, summing to the number of frames): independent chains of different lengths.
 
     executor: 'serial' (this process), 'process' (a local process pool of ``workers``,
     default the CPU count), 'dask' (a local Dask cluster of ``workers`` processes, default 2)
@@ -596,9 +599,16 @@ def run_frames(
     _resolve(task.function)
     if task.init is not None:
         _resolve(task.init)
-    chunk = DEFAULT_CHUNK if chunk is None else int(chunk)
-    if chunk < 1:
-        raise ReadySimError(f"chunk must be >= 1 frame, got {chunk}")
+    lengths = None
+    if chunk is not None and not isinstance(chunk, int | np.integer):
+        lengths = [int(c) for c in chunk]
+        if any(c < 1 for c in lengths):
+            raise ReadySimError(f"every chunk length must be >= 1 frame, got {lengths}")
+        chunk = lengths
+    else:
+        chunk = DEFAULT_CHUNK if chunk is None else int(chunk)
+        if chunk < 1:
+            raise ReadySimError(f"chunk must be >= 1 frame, got {chunk}")
     retries = int(retries)
     if retries < 0:
         raise ReadySimError(f"retries must be >= 0, got {retries}")
@@ -606,6 +616,8 @@ def run_frames(
         raise ReadySimError(f"workers must be >= 1, got {workers}")
     inputs = _normalise_frames(frames)
     n = len(inputs)
+    if lengths is not None and sum(lengths) != n:
+        raise ReadySimError(f"the chunk lengths {lengths} add up to {sum(lengths)} frames, expected {n}")
     inputs_hash = _digest(inputs)
     tdoc = _task_doc(task)
     key = _digest(tdoc, inputs_hash, n, chunk)
@@ -633,7 +645,11 @@ def run_frames(
     if resume and out_dir is not None:
         for i in range(n):
             results[i] = load_checkpoint(_frame_path(ckdir, i), key, i)
-    bounds = [(a, min(a + chunk, n)) for a in range(0, n, chunk)]
+    if lengths is None:
+        bounds = [(a, min(a + chunk, n)) for a in range(0, n, chunk)]
+    else:
+        ends = np.cumsum(lengths).tolist()
+        bounds = list(zip([0, *ends[:-1]], ends, strict=True))
 
     def pending(c: int) -> list[int]:
         a, b = bounds[c]

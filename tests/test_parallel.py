@@ -62,6 +62,27 @@ def test_serial_warm_starts_restart_at_each_chunk():
     assert run.results[4]["total"].dtype == np.float64 and run.results[4]["total"].shape == ()
 
 
+def test_chunk_lengths_give_independent_chains(tmp_path):
+    """chunk as a sequence of lengths: each chain's first frame starts cold, the pool gives the
+    serial result, a resume with other lengths is refused, bad lengths are refused."""
+    frames = _frames(9)
+    s = run_frames(TOY, frames, "serial", chunk=[2, 4, 3], progress=False)
+    starts = {0, 2, 6}
+    want = np.zeros(9)
+    for i in range(9):
+        want[i] = (0.0 if i in starts else want[i - 1]) + float(np.sum(frames[i]["x"] ** 2))
+    np.testing.assert_array_equal(s.stack("total"), want)
+    p = run_frames(TOY, frames, "process", workers=2, chunk=(2, 4, 3), out_dir=tmp_path, progress=False)
+    assert _same(s, p) and p.chunk == [2, 4, 3]
+    assert json.loads((tmp_path / "manifest.json").read_text())["chunk"] == [2, 4, 3]
+    with pytest.raises(ReadySimError, match="chunk"):
+        run_frames(TOY, frames, "serial", chunk=[3, 3, 3], out_dir=tmp_path, resume=True, progress=False)
+    with pytest.raises(ReadySimError, match="add up to 8 frames, expected 9"):
+        run_frames(TOY, frames, "serial", chunk=[4, 4], progress=False)
+    with pytest.raises(ReadySimError, match=">= 1 frame"):
+        run_frames(TOY, frames, "serial", chunk=[9, 0], progress=False)
+
+
 def test_process_pool_identical_to_serial_whatever_the_workers(tmp_path):
     frames = _frames(23)
     s = run_frames(TOY, frames, "serial", chunk=5, progress=False)

@@ -481,6 +481,7 @@ def test_deformable_frames_backward_pass_checkpoints_and_resumes(tmp_path: Path,
         return r
 
     monkeypatch.setattr(deformable, "solve_frame_deformable", cold_fails)
+    monkeypatch.setattr(deformable, "RESTART", False)  # the backward pass alone (restart: below)
     out = tmp_path / "run"
     run, _ = deformable.deformable_frames(pkg, kin, idr, None, st, out_dir=out)
     assert [bool(r["converged"]) for r in run.results] == [True, True, False]  # no successor
@@ -500,3 +501,78 @@ def test_deformable_frames_backward_pass_checkpoints_and_resumes(tmp_path: Path,
         assert str(a["status"]) == str(b["status"])
     deformable.deformable_frames(pkg, kin, idr, None, st, out_dir=out)
     assert not list(out.glob("backward_*"))
+
+
+def test_restart_pass_chains_each_unconverged_run_from_a_cold_predecessor() -> None:
+    """Each run of unconverged frames after a converged one is solved again as one chain that
+    starts cold at that converged frame; every frame keeps the better result; a run at the
+    first frame has no predecessor and is left; nothing to do when no such run exists."""
+    from readysim_mj.so.deformable import _restart
+
+    def res(ok: bool, cost: float) -> dict:
+        return {"converged": np.bool_(ok), "cost": np.float64(cost),
+                "status": np.array("converged" if ok else "time budget")}
+
+    frames = [{"q": np.array([float(i)])} for i in range(8)]
+    pattern = [False, True, False, False, True, True, False, False]
+    results = [res(ok, 1.0 if ok else 9.0) for ok in pattern]
+    calls: list = []
+
+    def solve(batch: list[dict], lengths: list[int]) -> tuple[list, np.ndarray]:
+        qs = [int(f["q"][0]) for f in batch]
+        calls.append((qs, list(lengths)))
+        assert not any(k.startswith("warm_") for f in batch for k in f)
+        # frame 6 stays unconverged (worse than before: kept), frame 5's cold result is
+        # worse than its converged one (kept), the others converge
+        return ([res(q != 6, 2.0 if q == 5 else (50.0 if q == 6 else 0.5)) for q in qs],
+                np.array([True] * len(qs)))
+
+    out, replaced, computed = _restart(frames, results, solve)
+    assert calls == [([1, 2, 3, 5, 6, 7], [3, 3])]  # chains 1-3 and 5-7; frame 0 has no predecessor
+    assert replaced.tolist() == [False, True, True, True, False, False, False, True]
+    assert computed.tolist() == replaced.tolist()
+    assert [bool(r["converged"]) for r in out] == [False, True, True, True, True, True, False, True]
+    assert str(out[1]["status"]).startswith("restart pass, the chain's cold start")
+    assert str(out[3]["status"]).startswith("restart pass, 2 frame(s) after")
+    assert all(out[i] is results[i] for i in (0, 4, 5, 6))
+    done = [res(True, 1.0), res(True, 1.0)]
+    assert not _restart(frames[:2], done, solve)[1].any() and len(calls) == 1
+
+
+def test_deformable_frames_restart_pass_checkpoints_and_resumes(tmp_path: Path,
+                                                                monkeypatch: pytest.MonkeyPatch) -> None:
+    """On a package on disk: a frame that fails warm from its chain's predecessor but converges
+    warm from a cold-started one is fixed by the restart pass; its checkpoints sit in
+    out_dir/restart_*; a resume reloads everything with the same arrays."""
+    import readysim_mj.so.deformable as deformable
+    from readysim_mj.mjcf.package import load_package, write_package
+
+    src = _slider_pendulum()
+    pkg = load_package(write_package(src.spec, src.meta, tmp_path / "pkg"))
+    kin = _kin(3)
+    idr = inverse_dynamics(pkg, kin)
+    st = SOSettings(mode="deformable", chunk=3)
+    real = deformable.solve_frame_deformable
+
+    def basin(dm, q, qdot, tau, warm=None, data=None, **kw):  # type: ignore[no-untyped-def]
+        r = dict(real(dm, q, qdot, tau, warm, data, **kw))
+        r["cold_chain"] = np.bool_(warm is None)  # this frame started cold
+        if q[0] > 0.4 and not (warm is not None and bool(warm.get("cold_chain", False))):
+            r["converged"], r["status"] = np.bool_(False), np.array("time budget (test)")
+        return r
+
+    monkeypatch.setattr(deformable, "solve_frame_deformable", basin)
+    out = tmp_path / "run"
+    monkeypatch.setattr(deformable, "RESTART", False)
+    plain, _ = deformable.deformable_frames(pkg, kin, idr, None, st, out_dir=out)
+    assert [bool(r["converged"]) for r in plain.results] == [True, True, False]
+    monkeypatch.setattr(deformable, "RESTART", True)
+    run, _ = deformable.deformable_frames(pkg, kin, idr, None, st, out_dir=out)
+    assert [bool(r["converged"]) for r in run.results] == [True, True, True]
+    assert str(run.results[2]["status"]).startswith("restart pass, 1 frame(s) after")
+    assert len(list(out.glob("restart_*"))) == 1 and bool(run.computed[2])
+    again, _ = deformable.deformable_frames(pkg, kin, idr, None, st, out_dir=out, resume=True)
+    assert not again.computed.any()
+    for a, b in zip(again.results, run.results, strict=True):
+        np.testing.assert_array_equal(a["activation"], b["activation"])
+        assert str(a["status"]) == str(b["status"])

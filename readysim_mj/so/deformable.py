@@ -54,6 +54,12 @@ looked stuck: the default chunk of 32 frames had given one worker 32 of the 34 f
 The chain's first frames (heel strike, cold started) then run out of their CPU budget while the
 frames after them converge, so ``deformable_frames`` ends with backward passes (``BACKWARD``,
 ``_backward``): an unconverged frame whose successor converged is solved again warm from it.
+Late stance (1.725-1.845 s) failed in the chain with the quadriceps off and the patella barely
+loaded (PF 0.006-0.03 BW): the basin the chain carried into them. A restart pass (``RESTART``,
+``_restart``) solves each run of unconverged frames again as one chain from a cold start at the
+converged frame before it: from a cold 1.705 s (319 s CPU) the chain converged all 8 frames
+1.705-1.845 s (2.7-53 s CPU each but 1.845 s, whose warm start ran out its budget and whose cold
+retry converged: 604 s), rectus femoris carrying 4-328 N, PF 0.00-0.31 BW, TF 2.3-3.2 BW.
 
 Method 'equilibrate' (``solve_frame_deformable(..., method="equilibrate")``): the
 secondary coordinates are always the knee solver's equilibrium
@@ -225,6 +231,7 @@ REDUCED_CALM = 3  # reduced: this many consecutive SLSQP steps with activations 
 #   (measured: SLSQP's own test also wants the constraint violation below its ftol, which the
 #   knee solves' tolerance keeps out of reach: 40 iterations at 3e-4 N m, steps <= 5e-5)
 BACKWARD = True  # deformable_frames: unconverged frames retried warm from a converged successor
+RESTART = True  # deformable_frames: runs of unconverged frames re-solved in a chain from a cold start
 CONDENSE = True  # equilibrate: the QP's secondary rows eliminated through K_ss (see module docs)
 
 
@@ -1461,7 +1468,7 @@ def _result_rank(r: Mapping[str, Any] | None) -> tuple[int, float]:
 
 
 def _backward(frames: Sequence[Mapping[str, np.ndarray]], results: list[Any],
-              solve: Any) -> tuple[list[Any], np.ndarray, np.ndarray]:
+              solve: Any, tried: set[int] | None = None) -> tuple[list[Any], np.ndarray, np.ndarray]:
     """Backward passes over a finished run (``BACKWARD``): every unconverged frame (not a
     failed one) whose successor converged is solved again, warm-started from that successor;
     the better of the two results is kept (``_result_rank``: converged, then feasible, then
@@ -1473,11 +1480,12 @@ def _backward(frames: Sequence[Mapping[str, np.ndarray]], results: list[Any],
     stance frames): the chain's first frames (heel strike, cold) run out of their CPU budget
     while the frame after them, warm, converges; frame 1.345 s warm from 1.365 s converged in
     29 s CPU. Returns the results, which frames a pass replaced, and which of those were
-    computed in this call (not reloaded from a pass's checkpoints)."""
+    computed in this call (not reloaded from a pass's checkpoints). ``tried``: frames not to
+    retry (updated with the ones this call retries)."""
     results = list(results)
     replaced = np.zeros(len(results), bool)
     computed = np.zeros(len(results), bool)
-    tried: set[int] = set()
+    tried = set() if tried is None else tried
     k = 0
     while True:
         cand = [i for i in range(len(results) - 1)
@@ -1500,6 +1508,81 @@ def _backward(frames: Sequence[Mapping[str, np.ndarray]], results: list[Any],
                 computed[i] = bool(c)
 
 
+def _restart(frames: Sequence[Mapping[str, np.ndarray]], results: list[Any],
+             solve: Any) -> tuple[list[Any], np.ndarray, np.ndarray]:
+    """The restart pass over a finished run (``RESTART``): each maximal run of unconverged (or
+    failed) frames a..b whose predecessor a-1 converged is solved again as one warm-started
+    chain a-1..b whose first frame starts cold, so that the chain can leave the basin the run
+    carried into those frames (a warm start keeps the predecessor's activations and secondary
+    coordinates; a cold start takes the frame's own kinematics and a QP's activations). Every
+    frame keeps the better of its two results (``_result_rank``); frame a-1's new result,
+    better or not, starts a. Runs at the run's first frame have no converged predecessor and
+    are left. ``solve(list of frame dicts, chain lengths)`` returns (their results, None for a
+    failed one; which of them were computed in this call), the chains independent, so the pass
+    runs on the run's executor. Returns the results, which frames it replaced, and which of
+    those were computed in this call."""
+    results = list(results)
+    n = len(results)
+    replaced = np.zeros(n, bool)
+    computed = np.zeros(n, bool)
+    ok = [r is not None and bool(r["converged"]) for r in results]
+    runs = []
+    i = 1
+    while i < n:
+        if ok[i] or not ok[i - 1]:
+            i += 1
+            continue
+        j = i
+        while j + 1 < n and not ok[j + 1]:
+            j += 1
+        runs.append((i - 1, j))
+        i = j + 1
+    if not runs:
+        return results, replaced, computed
+    idx = [k for a, b in runs for k in range(a, b + 1)]
+    start = {k: a for a, b in runs for k in range(a, b + 1)}
+    got, fresh = solve([dict(frames[k]) for k in idx], [b - a + 1 for a, b in runs])
+    for k, r, c in zip(idx, got, fresh, strict=True):
+        if r is not None and _result_rank(r) < _result_rank(results[k]):
+            r = dict(r)
+            lead = ("restart pass, the chain's cold start" if k == start[k] else
+                    f"restart pass, {k - start[k]} frame(s) after the chain's cold start")
+            r["status"] = np.array(f"{lead}: {r['status']}"[:300])
+            results[k] = r
+            replaced[k] = True
+            computed[k] = bool(c)
+    return results, replaced, computed
+
+
+def _passes(frames: Sequence[Mapping[str, np.ndarray]], results: list[Any], back: Any,
+            chains: Any) -> tuple[list[Any], np.ndarray, np.ndarray]:
+    """The passes after the chained run: backward (``_backward`` with ``back``), then the
+    restart pass (``_restart`` with ``chains``) and the backward passes again for what it
+    converged. Returns the results, which frames the passes replaced, which of those were
+    computed in this call."""
+    results = list(results)
+    replaced = np.zeros(len(results), bool)
+    computed = np.zeros(len(results), bool)
+    tried: set[int] = set()
+
+    def merge(rep: np.ndarray, comp: np.ndarray) -> None:
+        nonlocal replaced, computed
+        replaced = replaced | rep
+        computed = np.where(rep, comp, computed)
+
+    if BACKWARD:
+        results, rep, comp = _backward(frames, results, back, tried)
+        merge(rep, comp)
+    if RESTART:
+        results, rep, comp = _restart(frames, results, chains)
+        merge(rep, comp)
+        if BACKWARD and rep.any():  # retried again only where the successor changed
+            tried -= {i for i in range(len(results) - 1) if rep[i + 1]}
+            results, rep, comp = _backward(frames, results, back, tried)
+            merge(rep, comp)
+    return results, replaced, computed
+
+
 def deformable_frames(pkg: Any, kin: Any, id_result: Any, reserves: Sequence[Any] | None,
                       settings: Any, *, out_dir: str | Path | None = None, resume: bool = False,
                       progress: bool = False, chunk: int | None = None) -> tuple[Any, Any]:
@@ -1513,8 +1596,8 @@ def deformable_frames(pkg: Any, kin: Any, id_result: Any, reserves: Sequence[Any
     chunk = getattr(settings, "chunk", None) if chunk is None else chunk
     if chunk is not None and int(chunk) < 1:
         raise ReadySimError(f"chunk must be >= 1 frame, got {chunk}")
-    if out_dir is not None and not resume:  # a former run's backward passes are not this one's
-        for old in Path(out_dir).glob("backward_*"):
+    if out_dir is not None and not resume:  # a former run's passes are not this one's
+        for old in [*Path(out_dir).glob("backward_*"), *Path(out_dir).glob("restart_*")]:
             shutil.rmtree(old, ignore_errors=True)
     frames = [{"q": kin.q[i], "qdot": kin.qdot[i], "tau": id_result.generalized_forces[i]}
               for i in range(kin.n)]
@@ -1524,20 +1607,24 @@ def deformable_frames(pkg: Any, kin: Any, id_result: Any, reserves: Sequence[Any
         run = run_frames(task, frames, executor=settings.executor, workers=settings.workers,
                          out_dir=out_dir, resume=resume, progress=progress, chunk=chunk)
         dm = deformable_model(pkg, reserves, settings)
-        if BACKWARD:
-            def solve(batch: list[dict[str, np.ndarray]], k: int) -> tuple[Any, Any]:
-                # one chunk per frame (each carries its own start); checkpointed beside the
-                # run in a folder named by the pass and its inputs, so a resume reloads only
-                # the pass it would compute again
+        if BACKWARD or RESTART:
+            def passed(batch: list[dict[str, np.ndarray]], name: str, lengths: list[int]) -> tuple[Any, Any]:
+                # checkpointed beside the run in a folder named by the pass and its inputs, so
+                # a resume reloads only the pass it would compute again
                 sub = (None if out_dir is None else
-                       Path(out_dir) / f"backward_{k}_{_digest(batch)[:12]}")
-                w = min(int(settings.workers or (os.cpu_count() or 1)), len(batch))
+                       Path(out_dir) / f"{name}_{_digest(batch, lengths)[:12]}")
+                w = min(int(settings.workers or (os.cpu_count() or 1)), len(lengths))
                 r = run_frames(task, batch, executor=settings.executor, workers=w,
-                               out_dir=sub, resume=resume, progress=progress, chunk=1)
+                               out_dir=sub, resume=resume, progress=progress, chunk=lengths)
                 return r.results, r.computed
 
             t0 = _time.perf_counter()
-            res, rep, comp = _backward(frames, list(run.results), solve)
+            # a backward pass: one chunk per frame (each carries its own start); the restart
+            # pass: one chunk per chain
+            res, rep, comp = _passes(
+                frames, list(run.results),
+                lambda batch, k: passed(batch, f"backward_{k}", [1] * len(batch)),
+                lambda batch, lengths: passed(batch, "restart", list(lengths)))
             run = replace(run, results=tuple(res), wall_s=run.wall_s + _time.perf_counter() - t0,
                           computed=np.where(rep, comp, run.computed))
         return run, dm
@@ -1554,9 +1641,20 @@ def deformable_frames(pkg: Any, kin: Any, id_result: Any, reserves: Sequence[Any
     for i, fr in enumerate(frames):
         warm = results[-1] if results and i % ch else None
         results.append(deformable_frame((dm, data), fr, warm))
-    if BACKWARD:
-        results = _backward(frames, results, lambda batch, k: (
-            [deformable_frame((dm, data), f, None) for f in batch], np.ones(len(batch), bool)))[0]
+
+    def chains(batch: list[dict[str, np.ndarray]], lengths: list[int]) -> tuple[list[Any], np.ndarray]:
+        out: list[Any] = []
+        pos = 0
+        for length in lengths:
+            prev = None
+            for f in batch[pos:pos + length]:
+                prev = deformable_frame((dm, data), f, prev)
+                out.append(prev)
+            pos += length
+        return out, np.ones(len(batch), bool)
+
+    results = _passes(frames, results, lambda batch, k: (
+        [deformable_frame((dm, data), f, None) for f in batch], np.ones(len(batch), bool)), chains)[0]
     run = FrameRun(results=tuple(results), failed={}, computed=np.ones(len(frames), bool),
                    retried_chunks=(), executor="serial", chunk=ch, workers=1,
                    wall_s=_time.perf_counter() - t0)
