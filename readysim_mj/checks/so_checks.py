@@ -418,7 +418,10 @@ def _group_peak(so: Any, prefix: str) -> float | None:
           "deformable SO on lenhart2015 overground_17 stance: TF peak 2-4.5 BW, converged >= 98%")
 def validate_so_healthy(ctx: CheckContext) -> CheckResult:
     """Deformable-knee static optimization over the right stance of lenhart2015 overground_17:
-    IK (run_ik), 6 Hz kinematics, inverse dynamics with the force plates, deformable SO."""
+    IK (run_ik), 6 Hz kinematics, inverse dynamics with the force plates, deformable SO.
+    Options: executor, workers, chunk, frame_cpu_limit_s, step (marker frames per SO frame),
+    out_dir (the result's STO/CSV/JSON), checkpoints=DIR (the per-frame checkpoints, so a
+    killed validation continues with resume=1), work_dir (the converted package)."""
     from readysim_mj.parallel import DEFAULT_CHUNK
     from readysim_mj.so import SOSettings, static_optimization
 
@@ -440,7 +443,8 @@ def validate_so_healthy(ctx: CheckContext) -> CheckResult:
                           chunk=chunk,
                           **({} if budget is None else {"frame_cpu_limit_s": float(budget)}))
     t_so = time.perf_counter()
-    so = static_optimization(pkg, inp["kin"], inp["id"], settings)
+    so = static_optimization(pkg, inp["kin"], inp["id"], settings, out_dir=ctx.options.get("checkpoints"),
+                             resume=str(ctx.options.get("resume", "0")).lower() in ("1", "true", "yes"))
     so_wall = time.perf_counter() - t_so
     if "out_dir" in ctx.options:
         from readysim_mj.so import write_so_result
