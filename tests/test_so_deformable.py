@@ -573,6 +573,11 @@ def test_deformable_frames_restart_pass_checkpoints_and_resumes(tmp_path: Path,
     assert len(list(out.glob("restart_*"))) == 1 and bool(run.computed[2])
     again, _ = deformable.deformable_frames(pkg, kin, idr, None, st, out_dir=out, resume=True)
     assert not again.computed.any()
-    for a, b in zip(again.results, run.results, strict=True):
+    # the package held in memory runs the same passes in this process (its model is the one
+    # before the package's write-out round trip: equal to ~1e-5)
+    mem, _ = deformable.deformable_frames(src, kin, idr, None, st)
+    for a, b, c in zip(again.results, run.results, mem.results, strict=True):
         np.testing.assert_array_equal(a["activation"], b["activation"])
-        assert str(a["status"]) == str(b["status"])
+        np.testing.assert_allclose(c["activation"], b["activation"], atol=1e-4)
+        assert str(a["status"]) == str(b["status"]) and bool(c["converged"])
+    assert str(mem.results[2]["status"]).startswith("restart pass, 1 frame(s) after")
