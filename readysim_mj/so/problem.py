@@ -158,10 +158,14 @@ class SOSettings:
     (N m or N); executor/workers: how the frames run (``readysim_mj.parallel.run_frames``:
     'serial', 'process', 'dask', 'dask://HOST:PORT'); cold_start: where a frame without a
     predecessor starts its secondary coordinates: 'default' (the package's neutral values, clear
-    of the marker fit's penetrations) or 'kinematics' (the given q); frame_cpu_limit_s: a
-    deformable frame that has used this much process CPU time stops and returns its best
-    iterate flagged unconverged ("time budget", None: no limit), so one hard frame cannot hold
-    a run for hours; chunk: consecutive deformable frames per warm-started chain, the unit a
+    of the marker fit's penetrations) or 'kinematics' (the given q); frame_cpu_limit_s: the
+    process CPU budget of each stage of a deformable frame's solve (the alternation, then its
+    SLSQP polish, for each start: a warm start that leans on a reserve is followed by a cold
+    one), after which the stage stops with its best iterate flagged unconverged ("time
+    budget", None: no limit), so one hard frame cannot hold a run for hours: a frame uses at
+    most 2x the budget (one start) or 4x (two). Measured on lenhart2015 overground_17: 75 s
+    converged the cold start at 1.705 s in 106 s CPU, 300 s in 319 s (the alternation ran on
+    longer before the polish); chunk: consecutive deformable frames per warm-started chain, the unit a
     worker takes (None: ``readysim_mj.parallel.DEFAULT_CHUNK``); the results depend on it (a
     chain's first frame starts cold), never on the executor or the worker count."""
 
