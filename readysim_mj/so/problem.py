@@ -165,7 +165,8 @@ class SOSettings:
     budget", None: no limit), so one hard frame cannot hold a run for hours: a frame uses at
     most 2x the budget (one start) or 4x (two). Measured on lenhart2015 overground_17: 75 s
     converged the cold start at 1.705 s in 106 s CPU, 300 s in 319 s (the alternation ran on
-    longer before the polish); chunk: consecutive deformable frames per warm-started chain, the unit a
+    longer before the polish), and ``validate so-healthy`` converged 34 of 34 frames at 75 s
+    (the default since); chunk: consecutive deformable frames per warm-started chain, the unit a
     worker takes (None: ``readysim_mj.parallel.DEFAULT_CHUNK``); the results depend on it (a
     chain's first frame starts cold), never on the executor or the worker count."""
 
@@ -186,7 +187,7 @@ class SOSettings:
     executor: str = "serial"
     workers: int | None = None
     cold_start: str = "kinematics"
-    frame_cpu_limit_s: float | None = 300.0
+    frame_cpu_limit_s: float | None = 75.0
     chunk: int | None = None
 
 
