@@ -57,9 +57,9 @@ frames after them converge, so ``deformable_frames`` ends with backward passes (
 Late stance (1.725-1.845 s) failed in the chain with the quadriceps off and the patella barely
 loaded (PF 0.006-0.03 BW): the basin the chain carried into them. A restart pass (``RESTART``,
 ``_restart``) solves each run of unconverged frames again as one chain from a cold start at the
-converged frame before it: from a cold 1.705 s (319 s CPU) the chain converged all 8 frames
-1.705-1.845 s (2.7-53 s CPU each but 1.845 s, whose warm start ran out its budget and whose cold
-retry converged: 604 s), rectus femoris carrying 4-328 N, PF 0.00-0.31 BW, TF 2.3-3.2 BW.
+converged frame before it. In ``validate so-healthy`` (75 s budget, 2 workers) the chain from a
+cold 1.705 s converged all 8 frames 1.705-1.845 s (1.4-155 s CPU each; PF 0.004-0.31 BW, TF
+2.3-3.2 BW), so all 34 stance frames converged (6 of them by backward passes).
 
 Method 'equilibrate' (``solve_frame_deformable(..., method="equilibrate")``): the
 secondary coordinates are always the knee solver's equilibrium
