@@ -8,8 +8,9 @@ or None for a cold start; the result is a dict of numpy arrays/scalars.
 
 Warm starts and determinism. The frames are cut into chunks of ``chunk`` consecutive frames
 (a fixed size, :data:`DEFAULT_CHUNK` unless given, or the chunks' lengths in order, never
-derived from the executor or the worker count). A chunk's first frame always starts cold (``warm=None``); every other frame
-starts from the result of the frame before it; a frame whose predecessor failed starts cold.
+derived from the executor or the worker count). A chunk's first frame always starts cold
+(``warm=None``); every other frame starts from the result of the frame before it; a frame
+whose predecessor failed starts cold.
 Chunks are the unit handed to a worker. So, for a frame function that is a pure function of
 ``(frame, warm)``, the results are identical bit for bit whatever the executor, the number
 of workers, and whether the run was interrupted and resumed (a checkpoint holds the exact
@@ -118,7 +119,8 @@ class FrameRun:
     results: per frame, its result dict, or None where the frame failed; failed: frame ->
     reason; computed (n,) bool: computed in this call (False: reloaded from a checkpoint or
     failed); retried_chunks: chunks re-run after a worker died; executor, chunk (frames per
-    chunk, or the chunks' lengths), workers: how it ran; wall_s: s; out_dir: the checkpoint folder (None when temporary).
+    chunk, or the chunks' lengths), workers: how it ran; wall_s: s; out_dir: the checkpoint
+    folder (None when temporary).
     """
 
     results: tuple[Result | None, ...]

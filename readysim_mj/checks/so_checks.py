@@ -486,10 +486,9 @@ def validate_so_healthy(ctx: CheckContext) -> CheckResult:
         "knee_reserve_max_nm_all_frames": _reserve_peak(so, "knee_flex_r"),
         "iterations_median": float(np.median(so.iterations)),
         # frames the passes after the chained run converged (so.deformable._passes)
-        "converged_by_backward": int(sum(bool(c) and str(t).startswith("backward pass")
-                                         for c, t in zip(so.converged, so.status, strict=True))),
-        "converged_by_restart": int(sum(bool(c) and str(t).startswith("restart pass")
-                                        for c, t in zip(so.converged, so.status, strict=True))),
+        **{f"converged_by_{k}": int(sum(bool(c) and str(t).startswith(f"{k} pass")
+                                        for c, t in zip(so.converged, so.status, strict=True)))
+           for k in ("backward", "restart")},
         "chunk": chunk if chunk is not None else DEFAULT_CHUNK,
         "frame_ms_median": float(np.median(so.frame_time_s) * 1e3),
         "cpu_ms_median": float(np.nanmedian(so.cpu_time_s) * 1e3),
