@@ -581,3 +581,56 @@ def test_deformable_frames_restart_pass_checkpoints_and_resumes(tmp_path: Path,
         np.testing.assert_allclose(c["activation"], b["activation"], atol=1e-4)
         assert str(a["status"]) == str(b["status"]) and bool(c["converged"])
     assert str(mem.results[2]["status"]).startswith("restart pass, 1 frame(s) after")
+
+
+def test_gait_metrics_on_a_synthetic_stance() -> None:
+    """so-healthy's dissertation quantities on a stance the test builds: contralateral events
+    from the force plates, group peaks over the stance and over single support, the value at
+    an event only from a converged frame, the TF peaks and the two-peak verdict."""
+    from types import SimpleNamespace
+
+    from readysim_mj.checks.so_checks import _contralateral_events, _gait_metrics
+
+    t_all = np.round(np.arange(0.0, 1.001, 0.01), 3)
+    force = np.zeros((t_all.size, 2, 3))
+    force[:, 0, 1] = np.where((t_all < 0.2) | (t_all >= 0.8), 300.0, 0.0)  # left foot: off 0.2-0.8 s
+    force[:, 1, 1] = 500.0  # right foot in stance throughout
+    ld = SimpleNamespace(bodies=("calcn_l", "calcn_r"), force=force)
+    ev = _contralateral_events(ld, t_all, "calcn_r", (0.0, 1.0))
+    assert ev == {"cto": 0.2, "chs": 0.8}
+    assert _contralateral_events(ld, t_all, "calcn_l", (0.0, 1.0)) == {"cto": None, "chs": None}
+
+    t = np.round(np.arange(0.0, 1.001, 0.1), 3)  # 11 frames
+    n = t.size
+    names = ("vasmed1_r", "vasmed2_r", "recfem_r", "semimem_r", "soleus_r", "gasmed_r", "vasmed_l")
+    f = np.zeros((n, len(names)))
+    f[:, 0] = f[:, 1] = 100.0 * (1.0 - np.abs(t - 0.2))  # quadriceps peak at 0.2 s (CTO)
+    f[0, 3], f[5, 3] = 900.0, 300.0  # hamstrings: heel-strike spike, single-support peak at 0.5 s
+    f[:, 4] = 1000.0 * t  # plantarflexors rise to toe-off
+    f[:, 6] = 5000.0  # left-side muscle: in no group of the right leg
+    tf = np.array([2.0, 3.0, 3.0, 2.5, 2.0, 1.5, 2.0, 2.5, 3.2, 2.0, 1.0])
+    conv = np.ones(n, bool)
+    conv[8] = False  # the CHS frame did not converge
+    so = SimpleNamespace(time=t, converged=conv, muscle_names=names, muscle_force=f,
+                         activation=f / 1000.0, tf_total_bw=tf, tf_medial_n=600.0 * tf * 0.7,
+                         tf_lateral_n=600.0 * tf * 0.3, pf_total_bw=np.full(n, 0.5),
+                         ligament_names=("ACLam1", "ACLpl1", "PCLal1"),
+                         ligament_force=np.column_stack([10.0 * t, 5.0 * t, np.full(n, 7.0)]))
+    m = _gait_metrics(so, (0.0, 1.0), ev, "_r")
+    assert m["cto_pct_stance"] == pytest.approx(20.0) and m["chs_pct_stance"] == pytest.approx(80.0)
+    assert m["quadriceps_peak_n"] == pytest.approx(200.0) and m["quadriceps_peak_pct_stance"] == pytest.approx(20.0)
+    assert m["quadriceps_at_cto_n"] == pytest.approx(200.0)
+    assert m["hamstrings_peak_n"] == pytest.approx(900.0) and m["hamstrings_peak_n_ss"] == pytest.approx(300.0)
+    assert m["hamstrings_peak_pct_stance_ss"] == pytest.approx(50.0)
+    assert m["hamstrings_activation_peak_pct_stance"] == pytest.approx(0.0)
+    assert m["plantarflexors_peak_n"] == pytest.approx(1000.0)  # soleus at toe-off
+    assert m["plantarflexors_peak_n_ss"] == pytest.approx(700.0)  # 0.8 s unconverged: 0.7 s
+    assert np.isnan(m["plantarflexors_at_chs_n"]) and np.isnan(m["tf_medial_share_chs_pct"])
+    assert m["tf_medial_share_cto_pct"] == pytest.approx(70.0)
+    assert "iliopsoas_peak_n" not in m  # no such muscles
+    assert m["tf_peak1_bw"] == pytest.approx(3.0) and m["tf_peak1_pct_stance"] == pytest.approx(10.0)
+    assert m["tf_peak2_bw"] == pytest.approx(2.5)  # 3.2 at 0.8 s is unconverged
+    assert m["tf_dip_bw"] == pytest.approx(1.5) and m["tf_two_peaks"] is True
+    assert m["acl_peak_n_ss"] == pytest.approx(15.0 * 0.7) and m["pcl_peak_n_ss"] == pytest.approx(7.0)
+    so.tf_total_bw = np.linspace(1.0, 3.0, n)  # rising through stance: one peak
+    assert _gait_metrics(so, (0.0, 1.0), ev, "_r")["tf_two_peaks"] is False

@@ -387,7 +387,28 @@ def _stance_inputs(pkg: Any, trc: Path, xml: Path, side_body: str, n_frames: int
     loads = read_loads(xml, kin.time, bodies, threshold_n=STANCE_THRESHOLD_N)
     idr = inverse_dynamics(pkg, kin, loads)
     return {"kin": kin, "loads": loads, "id": idr, "stance": (t0, t1),
+            "events": _contralateral_events(ld, t_all, side_body, (t0, t1)),
             "ik_rms_max_mm": float(1e3 * np.nanmax(ik.rms))}
+
+
+def _contralateral_events(ld: Any, t_all: np.ndarray, side_body: str,
+                          stance: tuple[float, float]) -> dict[str, float | None]:
+    """Contralateral toe-off (CTO: the other foot's vertical ground force falls to the stance
+    threshold) and heel strike (CHS: it rises above it again) within ``stance``, from the
+    force plates of the whole trial; None where the trial does not show the event."""
+    other = side_body[:-1] + {"r": "l", "l": "r"}.get(side_body[-1], side_body[-1])
+    ks = [k for k, b in enumerate(ld.bodies) if b == other]
+    out: dict[str, float | None] = {"cto": None, "chs": None}
+    if not ks or other == side_body:
+        return out
+    on = sum(ld.force[:, k, 1] for k in ks) > STANCE_THRESHOLD_N
+    inside = (t_all >= stance[0]) & (t_all <= stance[1])
+    off_i = np.flatnonzero(inside & ~on & np.r_[False, on[:-1]])  # on -> off transitions
+    if off_i.size:
+        out["cto"] = float(t_all[off_i[0]])
+        on_i = np.flatnonzero(inside & on & np.r_[True, ~on[:-1]] & (t_all > out["cto"]))
+        out["chs"] = float(t_all[on_i[0]]) if on_i.size else None
+    return out
 
 
 def _reserve_column(so: Any, coordinate: str) -> np.ndarray | None:
@@ -406,12 +427,93 @@ def _reserve_peak(so: Any, coordinate: str, rows: np.ndarray | None = None) -> f
     return float(np.nanmax(v)) if v.size and np.any(np.isfinite(v)) else float("nan")
 
 
-def _group_peak(so: Any, prefix: str) -> float | None:
+def _group_peak(so: Any, prefix: str, rows: np.ndarray | None = None) -> float | None:
+    """Peak over ``rows`` (all frames when None) of the summed force of the ligament bundles
+    named ``prefix``...; None without such bundles or without a finite value."""
     cols = [j for j, n in enumerate(so.ligament_names) if n.upper().startswith(prefix)]
     if not cols:
         return None
     tot = np.nansum(so.ligament_force[:, cols], axis=1)
-    return float(np.nanmax(tot)) if np.any(np.isfinite(tot)) else None
+    tot = tot if rows is None else tot[rows]
+    return float(np.nanmax(tot)) if tot.size and np.any(np.isfinite(tot)) else None
+
+
+# the muscle groups of the dissertation's gait results (chapter 4, 4.4: quadriceps, hamstrings,
+# "gastrocnemii and soleus", iliopsoas; chapter 6, 6.4.3: gastrocnemii, gluteus maximus) by the
+# stems of lenhart2015's muscle names (side suffix and bundle number dropped: glmax1_r -> glmax)
+GAIT_GROUPS: dict[str, tuple[str, ...]] = {
+    "quadriceps": ("recfem", "vasint", "vaslat", "vasmed"),
+    "hamstrings": ("bflh", "bfsh", "semimem", "semiten"),
+    "plantarflexors": ("gasmed", "gaslat", "soleus"),
+    "gastrocnemii": ("gasmed", "gaslat"),
+    "iliopsoas": ("iliacus", "psoas"),
+    "gluteus_maximus": ("glmax",),
+}
+TWO_PEAK_DIP = 0.9  # the TF curve has two peaks when it dips below 90 % of the smaller one between them
+
+
+def _gait_metrics(so: Any, stance: tuple[float, float], events: dict[str, float | None],
+                  side: str) -> dict[str, Any]:
+    """The dissertation's gait quantities from a stance SO result, converged frames only:
+    muscle-group force peaks (and % of stance) over the stance and over single support
+    (``*_ss``: CTO to CHS, the window of chapter 4's 7 time points), group forces and the TF
+    medial share at CTO and CHS (the frame nearest the event), the first and second TF peaks
+    (first and second half of stance), the dip between them and whether the curve has two
+    peaks (dip < TWO_PEAK_DIP x the smaller peak), the hamstrings' mean activation peak
+    timing; knee loads over single support. NaN where no converged frame qualifies."""
+    import re
+
+    t = np.asarray(so.time, float)
+    ok = np.asarray(so.converged, bool)
+    nan = float("nan")
+    span = max(stance[1] - stance[0], 1e-12)
+    dt = float(np.median(np.diff(t))) if t.size > 1 else 0.0
+    cto, chs = events.get("cto"), events.get("chs")
+    ss = ok & (t >= (cto if cto is not None else np.inf) - dt / 2) & \
+        (t <= (chs if chs is not None else -np.inf) + dt / 2)
+
+    def pct(ti: float) -> float:
+        return 100.0 * (ti - stance[0]) / span
+
+    def peak(v: np.ndarray, rows: np.ndarray) -> tuple[float, float]:
+        w = np.where(rows & np.isfinite(v), v, -np.inf)
+        return (float(w.max()), pct(float(t[int(np.argmax(w))]))) if np.isfinite(w.max()) else (nan, nan)
+
+    def at(v: np.ndarray, te: float | None) -> float:
+        if te is None or not t.size:
+            return nan
+        i = int(np.argmin(np.abs(t - te)))
+        return float(v[i]) if ok[i] and abs(t[i] - te) <= dt and np.isfinite(v[i]) else nan
+
+    out: dict[str, Any] = {"cto_s": cto, "chs_s": chs,
+                           "cto_pct_stance": pct(cto) if cto is not None else None,
+                           "chs_pct_stance": pct(chs) if chs is not None else None}
+    stems = [re.sub(r"\d+$", "", n[: -len(side)]) if n.endswith(side) else None for n in so.muscle_names]
+    for g, members in GAIT_GROUPS.items():
+        cols = [j for j, s in enumerate(stems) if s in members]
+        if not cols:
+            continue
+        f = np.sum(so.muscle_force[:, cols], axis=1)
+        for tag, rows in (("", ok), ("_ss", ss)):
+            out[f"{g}_peak_n{tag}"], out[f"{g}_peak_pct_stance{tag}"] = peak(f, rows)
+        out[f"{g}_at_cto_n"], out[f"{g}_at_chs_n"] = at(f, cto), at(f, chs)
+        if g == "hamstrings":
+            out["hamstrings_activation_peak_pct_stance"] = peak(np.mean(so.activation[:, cols], axis=1), ok)[1]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        share = 100.0 * so.tf_medial_n / (so.tf_medial_n + so.tf_lateral_n)
+    out["tf_medial_share_cto_pct"], out["tf_medial_share_chs_pct"] = at(share, cto), at(share, chs)
+    mid = stance[0] + span / 2
+    (p1, w1), (p2, w2) = peak(so.tf_total_bw, ok & (t < mid)), peak(so.tf_total_bw, ok & (t >= mid))
+    out.update(tf_peak1_bw=p1, tf_peak1_pct_stance=w1, tf_peak2_bw=p2, tf_peak2_pct_stance=w2)
+    between = ok & (t >= stance[0] + w1 * span / 100) & (t <= stance[0] + w2 * span / 100)
+    dip = float(np.nanmin(so.tf_total_bw[between])) if np.isfinite(p1 + p2) and between.any() else nan
+    out["tf_dip_bw"] = dip
+    out["tf_two_peaks"] = bool(np.isfinite(dip) and dip < TWO_PEAK_DIP * min(p1, p2))
+    out["tf_peak_bw_ss"] = peak(so.tf_total_bw, ss)[0]
+    out["pf_peak_bw_ss"] = peak(so.pf_total_bw, ss)[0]
+    for lig in ("ACL", "PCL", "MCL", "LCL"):
+        out[f"{lig.lower()}_peak_n_ss"] = _group_peak(so, lig, ss)
+    return out
 
 
 @register("validate", "so-healthy",
@@ -443,8 +545,9 @@ def validate_so_healthy(ctx: CheckContext) -> CheckResult:
                           chunk=chunk,
                           **({} if budget is None else {"frame_cpu_limit_s": float(budget)}))
     t_so = time.perf_counter()
+    resume = str(ctx.options.get("resume", "0")).lower() in ("1", "true", "yes")
     so = static_optimization(pkg, inp["kin"], inp["id"], settings, out_dir=ctx.options.get("checkpoints"),
-                             resume=str(ctx.options.get("resume", "0")).lower() in ("1", "true", "yes"))
+                             resume=resume)
     so_wall = time.perf_counter() - t_so
     if "out_dir" in ctx.options:
         from readysim_mj.so import write_so_result
@@ -495,6 +598,8 @@ def validate_so_healthy(ctx: CheckContext) -> CheckResult:
         "so_wall_s": so_wall,
         "ik_rms_max_mm": inp["ik_rms_max_mm"],
         "total_wall_s": time.perf_counter() - t_start,
+        "resumed": resume,  # so_wall_s / total_wall_s then time the reload, not the frames
+        **_gait_metrics(so, inp["stance"], inp["events"], "_r"),
     }
     kr = _reserve_column(so, "knee_flex_r")
     rows = [{"time": float(so.time[i]), "converged": bool(so.converged[i]),
