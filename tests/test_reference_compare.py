@@ -246,7 +246,10 @@ def test_gait_loads_only_from_a_converged_run(tmp_path):
     res = tmp_path / "r"
     res.mkdir()
     doc = {"name": "so-healthy", "kind": "validate",
-           "metrics": {"converged_fraction": 0.5, "tf_peak_bw": 3.1, "pcl_peak_n": 150.0}}
+           "metrics": {"converged_fraction": 0.5, "tf_peak_bw_ss": 3.1, "pcl_peak_n": 150.0,
+                       "tf_medial_share_cto_pct": 55.0, "tf_medial_share_chs_pct": 85.0,
+                       "tf_peak1_bw": 3.0, "tf_dip_bw": 2.8, "tf_peak2_bw": 3.2, "tf_two_peaks": False,
+                       "plantarflexors_at_cto_n": 200.0, "total_wall_s": 120.0}}
     (res / "a.json").write_text(json.dumps(doc))
     got = {r.record_id for r in reproduce(results_dir=res).computed}
     assert not any(g.startswith(("ch4.", "ch6.")) for g in got)
@@ -257,6 +260,18 @@ def test_gait_loads_only_from_a_converged_run(tmp_path):
     assert got["ch4.S1.gait.tf_contact.peak"].difference == pytest.approx(310.0 - 402.0)
     assert got["ch6.subject2.gait.pcl.peak_force"].ours == pytest.approx(150.0)
     assert "ch4.S1.gait.acl.peak_force" not in got  # no number, no record
+    assert got["ch4.S2.gait.plantarflexors.force_cto"].difference == pytest.approx(200.0 - 90.0)
+    split = got["ch4.S1.gait.tf_contact.medial_lateral_chs"]
+    assert split.ours == pytest.approx((85.0, 15.0)) and split.difference == pytest.approx(6.0)
+    assert got["ch4.finding.gait_ml_shift_medial"].holds is True
+    two = got["ch6.finding.gait_tf_two_peaks"]  # a dip of 2.8 against peaks 3.0 / 3.2: not two peaks
+    assert two.holds is False and two.ours == pytest.approx((300.0, 280.0, 320.0))
+    assert two.wall_s == pytest.approx(120.0)
+    doc["metrics"].update(resumed=True, tf_medial_share_chs_pct=45.0)  # shifts lateral; wall not measured
+    (res / "a.json").write_text(json.dumps(doc))
+    got = {r.record_id: r for r in reproduce(results_dir=res).computed}
+    assert got["ch4.finding.gait_ml_shift_medial"].holds is False
+    assert np.isnan(got["ch6.finding.gait_tf_two_peaks"].wall_s)
 
 
 def test_strength_records_from_the_default_model_run(tmp_path):

@@ -623,6 +623,7 @@ def test_gait_metrics_on_a_synthetic_stance() -> None:
     assert m["hamstrings_peak_n"] == pytest.approx(900.0) and m["hamstrings_peak_n_ss"] == pytest.approx(300.0)
     assert m["hamstrings_peak_pct_stance_ss"] == pytest.approx(50.0)
     assert m["hamstrings_activation_peak_pct_stance"] == pytest.approx(0.0)
+    assert m["hamstrings_activation_peak_pct_stance_ss"] == pytest.approx(50.0)
     assert m["plantarflexors_peak_n"] == pytest.approx(1000.0)  # soleus at toe-off
     assert m["plantarflexors_peak_n_ss"] == pytest.approx(700.0)  # 0.8 s unconverged: 0.7 s
     assert np.isnan(m["plantarflexors_at_chs_n"]) and np.isnan(m["tf_medial_share_chs_pct"])

@@ -498,7 +498,9 @@ def _gait_metrics(so: Any, stance: tuple[float, float], events: dict[str, float 
             out[f"{g}_peak_n{tag}"], out[f"{g}_peak_pct_stance{tag}"] = peak(f, rows)
         out[f"{g}_at_cto_n"], out[f"{g}_at_chs_n"] = at(f, cto), at(f, chs)
         if g == "hamstrings":
-            out["hamstrings_activation_peak_pct_stance"] = peak(np.mean(so.activation[:, cols], axis=1), ok)[1]
+            a = np.mean(so.activation[:, cols], axis=1)
+            for tag, rows in (("", ok), ("_ss", ss)):
+                out[f"hamstrings_activation_peak_pct_stance{tag}"] = peak(a, rows)[1]
     with np.errstate(invalid="ignore", divide="ignore"):
         share = 100.0 * so.tf_medial_n / (so.tf_medial_n + so.tf_lateral_n)
     out["tf_medial_share_cto_pct"], out["tf_medial_share_chs_pct"] = at(share, cto), at(share, chs)

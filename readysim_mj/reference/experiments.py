@@ -292,6 +292,10 @@ class ResultsFolder:
             return None
         return float(v)
 
+    def flag(self, check: str, name: str) -> bool | None:
+        v = self.docs.get(check, {}).get("metrics", {}).get(name)
+        return v if isinstance(v, bool) else None
+
     def table(self, check: str, name: str) -> list[dict[str, Any]]:
         t = self.docs.get(check, {}).get("tables", {}).get(name)
         return list(t) if isinstance(t, list) else []
@@ -493,36 +497,86 @@ def ch3_strength(recs: dict[str, Record], res: ResultsFolder) -> list[Reproducti
     return out
 
 
-# so-healthy metric -> (records, factor to the record's unit); converged frames only
+# so-healthy metric -> (records, factor to the record's unit); converged frames only. Chapter 4's
+# 7 gait time points span single support (CTO to CHS), so its records take the metrics over that
+# window (*_ss) or at its events; chapter 6's span the stance, so its records take the stance's
 GAIT_LOADS: dict[str, tuple[tuple[str, ...], float]] = {
-    "tf_peak_bw": (("ch4.S1.gait.tf_contact.peak", "ch4.S2.gait.tf_contact.peak"), 100.0),
-    "pf_peak_bw": (("ch4.S1.gait.pf_contact.peak", "ch4.S2.gait.pf_contact.peak",
-                    "ch6.subject1.gait.pf_contact.peak", "ch6.subject2.gait.pf_contact.peak"), 100.0),
-    "acl_peak_n": (("ch4.S1.gait.acl.peak_force", "ch4.S2.gait.acl.peak_force"), 1.0),
-    "pcl_peak_n": (("ch4.S1.gait.pcl.peak_force", "ch4.S2.gait.pcl.peak_force",
-                    "ch6.subject1.gait.pcl.peak_force", "ch6.subject2.gait.pcl.peak_force"), 1.0),
-    "mcl_peak_n": (("ch4.S1.gait.mcl.peak_force", "ch4.S2.gait.mcl.peak_force"), 1.0),
+    "tf_peak_bw_ss": (("ch4.S1.gait.tf_contact.peak", "ch4.S2.gait.tf_contact.peak"), 100.0),
+    "pf_peak_bw_ss": (("ch4.S1.gait.pf_contact.peak", "ch4.S2.gait.pf_contact.peak"), 100.0),
+    "pf_peak_bw": (("ch6.subject1.gait.pf_contact.peak", "ch6.subject2.gait.pf_contact.peak"), 100.0),
+    "acl_peak_n_ss": (("ch4.S1.gait.acl.peak_force", "ch4.S2.gait.acl.peak_force"), 1.0),
+    "pcl_peak_n_ss": (("ch4.S1.gait.pcl.peak_force", "ch4.S2.gait.pcl.peak_force"), 1.0),
+    "pcl_peak_n": (("ch6.subject1.gait.pcl.peak_force", "ch6.subject2.gait.pcl.peak_force"), 1.0),
+    "mcl_peak_n_ss": (("ch4.S1.gait.mcl.peak_force", "ch4.S2.gait.mcl.peak_force"), 1.0),
+    "quadriceps_peak_n_ss": (("ch4.S1.gait.quadriceps.peak_force", "ch4.S2.gait.quadriceps.peak_force"), 1.0),
+    "quadriceps_peak_n": (("ch6.subject1.gait.quadriceps.peak_force",
+                           "ch6.subject2.gait.quadriceps.peak_force"), 1.0),
+    "hamstrings_peak_n_ss": (("ch4.S1.gait.hamstrings.peak_force", "ch4.S2.gait.hamstrings.peak_force"), 1.0),
+    "plantarflexors_at_cto_n": (("ch4.S1.gait.plantarflexors.force_cto",
+                                 "ch4.S2.gait.plantarflexors.force_cto"), 1.0),
+    "plantarflexors_peak_n_ss": (("ch4.S1.gait.plantarflexors.peak_force",
+                                  "ch4.S2.gait.plantarflexors.peak_force"), 1.0),
+    "iliopsoas_at_chs_n": (("ch4.S1.gait.iliopsoas.force_chs", "ch4.S2.gait.iliopsoas.force_chs"), 1.0),
+    "gastrocnemii_peak_n": (("ch6.subject1.gait.gastrocnemii.peak_force",
+                             "ch6.subject2.gait.gastrocnemii.peak_force"), 1.0),
+    "tf_peak1_bw": (("ch6.subject1.gait.tf_contact.peak1", "ch6.subject2.gait.tf_contact.peak1"), 100.0),
+    "tf_peak2_bw": (("ch6.subject1.gait.tf_contact.peak2", "ch6.subject2.gait.tf_contact.peak2"), 100.0),
+    "hamstrings_activation_peak_pct_stance_ss": (("ch4.gait.activation.hamstrings_peak_timing",), 1.0),
+}
+# so-healthy's TF medial share at an event -> records of the (medial, lateral) split in %
+GAIT_SPLITS: dict[str, tuple[str, ...]] = {
+    "tf_medial_share_cto_pct": ("ch4.S1.gait.tf_contact.medial_lateral_cto",
+                                "ch4.S2.gait.tf_contact.medial_lateral_cto"),
+    "tf_medial_share_chs_pct": ("ch4.S1.gait.tf_contact.medial_lateral_chs",
+                                "ch4.S2.gait.tf_contact.medial_lateral_chs"),
 }
 GAIT_MIN_CONVERGED = 0.98  # the so-healthy check's own bar: below it the peaks are no result
 
 
 def ch4_gait_loads(recs: dict[str, Record], res: ResultsFolder) -> list[Reproduction]:
-    """Gait stance knee loads from ``validate so-healthy`` (lenhart2015 overground_17,
-    deformable SO) against the dissertation's models S1/S2 (ch4) and subjects (ch6); only
-    when the run converged on at least 98 % of its frames."""
-    conv = res.metric("so-healthy", "converged_fraction")
+    """Gait stance muscle and knee loads from ``validate so-healthy`` (lenhart2015
+    overground_17, deformable SO) against the dissertation's models S1/S2 (ch4) and subjects
+    (ch6), and the two gait findings (the medial shift of the TF contact from CTO to CHS, the
+    two-peak TF curve); only when the run converged on at least 98 % of its frames."""
+    key = "so-healthy"
+    conv = res.metric(key, "converged_fraction")
     if conv is None or conv < GAIT_MIN_CONVERGED:
         return []
-    wall = res.metric("so-healthy", "total_wall_s") or 0.0
-    note = f"lenhart2015 overground_17 stance, deformable SO; {res.source('so-healthy')}"
+    resumed = res.flag(key, "resumed") is True
+    # a resumed run times the reload of its checkpoints, not the frames: no wall time then
+    wall = float("nan") if resumed else (res.metric(key, "total_wall_s") or 0.0)
+    note = (f"lenhart2015 overground_17 stance, deformable SO{' (resumed from checkpoints)' if resumed else ''};"
+            f" {res.source(key)}")
     out: list[Reproduction] = []
     for metric, (rids, f) in GAIT_LOADS.items():
-        v = res.metric("so-healthy", metric)
+        v = res.metric(key, metric)
         if v is None:
             continue
         for rid in rids:
             if rid in recs:
                 out.append(_rep(recs[rid], v * f, None, note, wall))
+    for metric, rids in GAIT_SPLITS.items():
+        v = res.metric(key, metric)
+        if v is None:
+            continue
+        for rid in rids:
+            if rid in recs:
+                out.append(_rep(recs[rid], (v, 100.0 - v), None, note, wall))
+    cto, chs = (res.metric(key, m) for m in GAIT_SPLITS)
+    f = recs.get("ch4.finding.gait_ml_shift_medial")
+    if f is not None and cto is not None and chs is not None:
+        out.append(_rep(f, (cto, chs), chs > cto and chs > 50.0,
+                        note + "; ours: medial share at CTO, at CHS (%); holds: it grows and ends "
+                        "above 50 %", wall))
+    from readysim_mj.checks.so_checks import TWO_PEAK_DIP  # the verdict's own bar
+
+    two = res.flag(key, "tf_two_peaks")
+    p1, dip, p2 = (res.metric(key, m) for m in ("tf_peak1_bw", "tf_dip_bw", "tf_peak2_bw"))
+    f = recs.get("ch6.finding.gait_tf_two_peaks")
+    if f is not None and two is not None and None not in (p1, dip, p2):
+        out.append(_rep(f, (100.0 * p1, 100.0 * dip, 100.0 * p2), two,
+                        note + "; ours: first peak, dip, second peak (%BW); holds: the dip is below "
+                        f"{100 * TWO_PEAK_DIP:g} % of the smaller peak", wall))
     return out
 
 
@@ -546,7 +600,9 @@ def _reason(r: Record) -> str:
     if rid.startswith("ch6.table6_1") or "scale_factors" in rid:
         return "needs scale factors of the dissertation's subjects (scale-identity on shared data)"
     if "chair" in rid:
-        return "needs a chair-rise pipeline run"
+        return "no chair-rise trial in the shared data (gait only: lenhart2015 overground_17, DM og3-og6)"
+    if ".emg." in rid:
+        return "the subjects' EMG timing (a measurement of theirs; our gait trial has no EMG)"
     if "runtime" in rid:
         return "needs a pipeline run folder (--run) with stage times"
     if r.kind == "finding":
