@@ -285,3 +285,23 @@ def test_strength_records_from_the_default_model_run(tmp_path):
     assert got["ch3.model.S1.extension.peak_torque"].ours == pytest.approx(180.0)  # not lenhart's
     assert got["ch3.model.S1.extension.peak_torque"].difference == pytest.approx(180.0 - 156.4)
     assert got["ch3.model.S1.flexion.rms_vs_mean"].ours == pytest.approx(10.0)
+
+
+def test_gait_curves_figure_from_the_so_healthy_table(tmp_path):
+    """compare dissertation draws our gait curves (converged frames of so-healthy's table) with
+    the dissertation's gait records; no table, no such figure."""
+    res = tmp_path / "r"
+    res.mkdir()
+    pct = np.linspace(0.0, 100.0, 11)
+    frames = [{"time": float(p), "pct_stance": float(p), "converged": i != 3, "tf_bw": 2.0 + np.sin(p / 20),
+               "pf_bw": 0.5, "quadriceps_n": 500.0, "hamstrings_n": 100.0} for i, p in enumerate(pct)]
+    doc = {"name": "so-healthy", "kind": "validate", "tables": {"frames": frames},
+           "metrics": {"converged_fraction": 1.0, "cto_pct_stance": 20.0, "chs_pct_stance": 80.0}}
+    (res / "so.json").write_text(json.dumps(doc))
+    s = compare_dissertation(tmp_path / "out", results_dir=res)
+    assert "compare_gait_curves.png" in s["figures"]
+    assert (tmp_path / "out" / "compare_gait_curves.png").stat().st_size > 1000
+    doc["tables"] = {}
+    (res / "so.json").write_text(json.dumps(doc))
+    s = compare_dissertation(tmp_path / "out2", results_dir=res)
+    assert "compare_gait_curves.png" not in s["figures"]

@@ -452,6 +452,16 @@ GAIT_GROUPS: dict[str, tuple[str, ...]] = {
 TWO_PEAK_DIP = 0.9  # the TF curve has two peaks when it dips below 90 % of the smaller one between them
 
 
+def _group_columns(muscle_names: Any, side: str) -> dict[str, list[int]]:
+    """GAIT_GROUPS -> the indices of ``muscle_names`` (those ending in ``side``) in each group
+    present; a muscle's stem is its name without the side suffix and bundle number."""
+    import re
+
+    stems = [re.sub(r"\d+$", "", n[: -len(side)]) if n.endswith(side) else None for n in muscle_names]
+    cols = {g: [j for j, s in enumerate(stems) if s in members] for g, members in GAIT_GROUPS.items()}
+    return {g: c for g, c in cols.items() if c}
+
+
 def _gait_metrics(so: Any, stance: tuple[float, float], events: dict[str, float | None],
                   side: str) -> dict[str, Any]:
     """The dissertation's gait quantities from a stance SO result, converged frames only:
@@ -461,8 +471,6 @@ def _gait_metrics(so: Any, stance: tuple[float, float], events: dict[str, float 
     (first and second half of stance), the dip between them and whether the curve has two
     peaks (dip < TWO_PEAK_DIP x the smaller peak), the hamstrings' mean activation peak
     timing; knee loads over single support. NaN where no converged frame qualifies."""
-    import re
-
     t = np.asarray(so.time, float)
     ok = np.asarray(so.converged, bool)
     nan = float("nan")
@@ -488,11 +496,7 @@ def _gait_metrics(so: Any, stance: tuple[float, float], events: dict[str, float 
     out: dict[str, Any] = {"cto_s": cto, "chs_s": chs,
                            "cto_pct_stance": pct(cto) if cto is not None else None,
                            "chs_pct_stance": pct(chs) if chs is not None else None}
-    stems = [re.sub(r"\d+$", "", n[: -len(side)]) if n.endswith(side) else None for n in so.muscle_names]
-    for g, members in GAIT_GROUPS.items():
-        cols = [j for j, s in enumerate(stems) if s in members]
-        if not cols:
-            continue
+    for g, cols in _group_columns(so.muscle_names, side).items():
         f = np.sum(so.muscle_force[:, cols], axis=1)
         for tag, rows in (("", ok), ("_ss", ss)):
             out[f"{g}_peak_n{tag}"], out[f"{g}_peak_pct_stance{tag}"] = peak(f, rows)
@@ -604,10 +608,14 @@ def validate_so_healthy(ctx: CheckContext) -> CheckResult:
         **_gait_metrics(so, inp["stance"], inp["events"], "_r"),
     }
     kr = _reserve_column(so, "knee_flex_r")
-    rows = [{"time": float(so.time[i]), "converged": bool(so.converged[i]),
+    t0, t1 = inp["stance"]
+    groups = {g: np.sum(so.muscle_force[:, c], axis=1) for g, c in _group_columns(so.muscle_names, "_r").items()}
+    rows = [{"time": float(so.time[i]), "pct_stance": 100.0 * (float(so.time[i]) - t0) / (t1 - t0),
+             "converged": bool(so.converged[i]),
              "knee_reserve_nm": float(kr[i]) if kr is not None else float("nan"),
              "tf_bw": float(so.tf_total_bw[i]), "tf_medial_bw": float(so.tf_medial_bw[i]),
              "tf_lateral_bw": float(so.tf_lateral_bw[i]), "pf_bw": float(so.pf_total_bw[i]),
+             **{f"{g}_n": float(v[i]) for g, v in groups.items()},
              "iterations": int(so.iterations[i]), "status": so.status[i][:120]}
             for i in range(so.time.shape[0])]
     ligs = [{"ligament": n, "peak_n": float(np.nanmax(so.ligament_force[:, j]))}

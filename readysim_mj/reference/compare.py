@@ -11,8 +11,8 @@ from pathlib import Path
 from typing import Any
 
 from readysim_mj.errors import ReadySimError
-from readysim_mj.reference.experiments import ReproductionSet, reproduce
-from readysim_mj.reference.records import Record
+from readysim_mj.reference.experiments import ReproductionSet, read_results_folder, reproduce
+from readysim_mj.reference.records import Record, load_records
 
 COLUMNS = ("record_id", "quantity", "unit", "abaqus", "ours", "difference", "holds", "wall_s",
            "abaqus_runtime_s", "echo", "note")
@@ -68,6 +68,77 @@ def _figures(rs: ReproductionSet, out: Path) -> list[Path]:
     return figs
 
 
+# a gait record's quantity (by its id) -> (the so-healthy frames-table column, factor to the
+# record's unit, panel); chapter 4 and 6 gait stance records only
+GAIT_CURVES: dict[str, tuple[str, float, str]] = {
+    ".gait.tf_contact.": ("tf_bw", 100.0, "knee"), ".gait.pf_contact.": ("pf_bw", 100.0, "knee"),
+    ".gait.quadriceps.": ("quadriceps_n", 1.0, "muscles"),
+    ".gait.hamstrings.": ("hamstrings_n", 1.0, "muscles"),
+    ".gait.plantarflexors.": ("plantarflexors_n", 1.0, "muscles"),
+    ".gait.gastrocnemii.": ("gastrocnemii_n", 1.0, "muscles"),
+    ".gait.iliopsoas.": ("iliopsoas_n", 1.0, "muscles"),
+}
+
+
+def _gait_figure(doc: dict[str, Any], records: Sequence[Record], out: Path) -> Path | None:
+    """Our gait stance curves (``validate so-healthy``'s frames table, converged frames) with the
+    dissertation's gait numbers over them: a record of an event (CTO, CHS) as a marker at that
+    event of our trial, a peak without an event as a dashed level. None without the table."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    frames = [r for r in doc.get("tables", {}).get("frames", []) if r.get("converged")]
+    if not frames or "pct_stance" not in frames[0]:
+        return None
+    m = doc.get("metrics", {})
+    events = {"CTO": m.get("cto_pct_stance"), "CHS": m.get("chs_pct_stance")}
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.5))
+    panels = {"knee": (axes[0], "%BW"), "muscles": (axes[1], "N")}
+    x = [float(r["pct_stance"]) for r in frames]
+    drawn: set[str] = set()
+    colours: dict[str, Any] = {}
+    for key, (col, f, panel) in GAIT_CURVES.items():
+        if col not in frames[0]:
+            continue
+        ax = panels[panel][0]
+        (line,) = ax.plot(x, [f * float(r[col]) for r in frames], lw=1.5, label=f"ours: {col[:-2] if col.endswith('_n') else col}")
+        colours[key] = line.get_color()
+        drawn.add(key)
+    for r in records:
+        key = next((k for k in GAIT_CURVES if k in r.id), None)
+        if key not in drawn or not isinstance(r.value, float | int):
+            continue
+        ax = panels[GAIT_CURVES[key][2]][0]
+        who = r.condition.get("model") or r.condition.get("subject") or ""
+        ev = events.get(str(r.condition.get("event", "")))
+        if ev is not None:
+            ax.plot([ev], [float(r.value)], "o", mfc="none", color=colours[key], ms=7)
+            ax.annotate(f"{who} {r.condition['event']}", (ev, float(r.value)), fontsize=6,
+                        xytext=(3, 3), textcoords="offset points")
+        else:
+            ax.axhline(float(r.value), ls="--", lw=0.7, color=colours[key])
+            what = r.condition.get("event") or r.condition.get("when") or "peak"
+            ax.annotate(f"{who} {what}", (1.0, float(r.value)), fontsize=6,
+                        xytext=(0, 2), textcoords="offset points")
+    for name, ev in events.items():
+        for ax, _ in panels.values():
+            if ev is not None:
+                ax.axvline(ev, color="0.6", lw=0.6)
+                ax.text(ev, ax.get_ylim()[1], name, fontsize=7, ha="center", va="bottom")
+    for title, (ax, unit) in panels.items():
+        ax.set_xlabel("% of stance (our trial)")
+        ax.set_ylabel(unit)
+        ax.set_title(f"gait {title}: lines ours, markers / dashes the dissertation", fontsize=9)
+        ax.legend(fontsize=7)
+    p = out / "compare_gait_curves.png"
+    fig.tight_layout()
+    fig.savefig(p, dpi=100)
+    plt.close(fig)
+    return p
+
+
 def compare_dissertation(out_dir: str | Path, run_dir: str | Path | None = None,
                          records: Sequence[Record] | None = None,
                          figures: bool = True,
@@ -118,6 +189,10 @@ def compare_dissertation(out_dir: str | Path, run_dir: str | Path | None = None,
     md += [f"| {m.record_id} | {m.reason} |" for m in rs.missing]
     if figures:
         figs = _figures(rs, out)
+        if results_dir is not None:
+            doc = read_results_folder(results_dir).docs.get("so-healthy")
+            g = _gait_figure(doc, records if records is not None else load_records(), out) if doc else None
+            figs += [g] if g is not None else []
         summary["figures"] = [p.name for p in figs]
         md += ["", "## Figures", ""] + [f"![{p.stem}]({p.name})" for p in figs]
     (out / "comparison.md").write_text("\n".join(md) + "\n")
