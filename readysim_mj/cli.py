@@ -211,7 +211,8 @@ def _cmd_so(args: argparse.Namespace) -> int:
     idr = inverse_dynamics(pkg, kin, loads)
     reserves = read_reserve_actuators(args.reserves) if args.reserves else None
     settings = SOSettings(cost=args.cost, exponent=args.exponent, mode=args.mode,
-                          executor=args.executor, workers=args.workers, chunk=args.chunk)
+                          executor=args.executor, workers=args.workers, chunk=args.chunk,
+                          min_activation=args.min_activation)
     res = static_optimization(pkg, kin, idr, reserves=reserves, settings=settings,
                               out_dir=Path(args.out) / "so_frames" if args.mode == "deformable" else None,
                               resume=args.resume)
@@ -479,6 +480,8 @@ def build_parser() -> argparse.ArgumentParser:
     po.add_argument("--chunk", type=int, default=None,
                     help="deformable: frames per warm-started chain, the unit a worker takes "
                          "(default 32; the results depend on it, not on the workers)")
+    po.add_argument("--min-activation", type=float, default=0.0, metavar="A",
+                    help="lower bound of the activations (muscle tone; default 0)")
     po.add_argument("--resume", action="store_true",
                     help="deformable: continue a killed run from its per-frame checkpoints")
     po.add_argument("-o", "--out", required=True, help="output folder")

@@ -193,9 +193,15 @@ def _digest_into(h: Any, obj: Any) -> None:
             _digest_into(h, v)
     elif is_dataclass(obj) and not isinstance(obj, type):
         h.update(b"D" + type(obj).__qualname__.encode())
+        # fields added later, at the value that behaves as before they existed, are left out,
+        # so checkpoints written before them stay resumable (``__digest_neutral__``)
+        neutral = getattr(type(obj), "__digest_neutral__", {})
         for f in fields(obj):
+            v = getattr(obj, f.name)
+            if f.name in neutral and v == neutral[f.name]:
+                continue
             _digest_into(h, f.name)
-            _digest_into(h, getattr(obj, f.name))
+            _digest_into(h, v)
     else:
         raise ReadySimError(
             f"cannot fingerprint a {type(obj).__name__} in the task arguments; expected None, "

@@ -300,3 +300,39 @@ def test_so_opensim_quick(shared_data: Path) -> None:
     res = validate_so_opensim(CheckContext(shared_data, quick=True))
     assert res.passed, res.metrics
     assert res.metrics["id_rmse_nm_vs_opensim_max"] < 0.05
+
+
+def test_min_activation_bounds_the_antagonist_and_is_checked() -> None:
+    """min_activation keeps the antagonist at the tone (0 without it), the agonist makes up its
+    moment; a bound outside [0, 1) is a clear error; the checkpoint fingerprint of the settings
+    leaves the new field out at 0 (runs written before it resume) and counts it otherwise."""
+    from readysim_mj.errors import ReadySimError
+    from readysim_mj.parallel import _digest
+
+    pkg = _pendulum(muscles=True)
+    q0, tau = 0.2, 10.0
+    r, F1 = _analytic_inputs(pkg, q0)
+    reserve = (Reserve("theta_reserve", "coordinate", 1.0, coordinate="theta"),)
+    sols = {}
+    for a_min in (0.0, 0.05):
+        som = so_model(pkg, reserve, SOSettings(min_activation=a_min))
+        qpos, qvel, _, J = map_state(som.idm, np.array([q0]), np.zeros(1))
+        sols[a_min] = solve_frame(som, qpos, qvel, J, np.array([tau]))
+    off, on = sols[0.0], sols[0.05]
+    assert off.converged and on.converged
+    assert off.activation[1] == pytest.approx(0.0, abs=1e-6)
+    assert on.activation[1] == pytest.approx(0.05, abs=1e-6) and on.activation.min() >= 0.05 - 1e-9
+    # the agonist (and reserve) carry the antagonist's extra moment: torque still balanced
+    moment = float(r @ (on.activation * F1)) + float(on.reserve_force[0])
+    assert moment == pytest.approx(tau, abs=1e-5) and on.activation[0] > off.activation[0]
+    for bad in (-0.1, 1.0):
+        with pytest.raises(ReadySimError, match="min_activation"):
+            so_model(pkg, reserve, SOSettings(min_activation=bad))
+    import dataclasses
+
+    # SOSettings as it was before min_activation: the same fingerprint as today's at 0
+    before = dataclasses.make_dataclass(
+        "SOSettings", [(f.name, f.type, dataclasses.field(default=f.default))
+                       for f in dataclasses.fields(SOSettings) if f.name != "min_activation"], frozen=True)
+    assert _digest(before()) == _digest(SOSettings())
+    assert _digest(before()) != _digest(SOSettings(min_activation=0.01))

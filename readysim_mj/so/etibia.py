@@ -85,6 +85,12 @@ FIRST_PEAK_PCT = (0.0, 35.0)
 SECOND_PEAK_PCT = (35.0, 65.0)
 GRAVITY = 9.80665
 STRENGTH_FACTORS = (0.75, 1.0, 1.5, 2.0)
+# the deformable SO's activation floor on this knee (SOSettings.min_activation): its dome
+# patella flips with the quadriceps off (pf_flex 1.05 rad at 3 deg knee flexion, 0.14-0.18 rad
+# with 0.5-5 % of their F0); on 4 frames of og3 1 % made 4 of 4 converge (0 %: 1 of 4, the
+# others out of their CPU budget) at the same TF force within 7 % (383/914/177/377 N; activation
+# cost, a 40 s CPU budget per stage)
+DEFORMABLE_MIN_ACTIVATION = 0.01
 FREE_KNEE: tuple[str, ...] = ("knee_add_r",)
 PARTS = ("total", "medial", "lateral")
 
@@ -518,7 +524,8 @@ def predict(su: Setup, inp: TrialInputs, *, knee_strength: float = 1.0, so_setti
         extra["pt_force_n"] = normalise(kin.time, rx.pt_force, t0, t1)
         extra["condyle_spacing_m"] = normalise(kin.time, rx.spacing, t0, t1)
     else:
-        settings = dataclasses.replace(settings, mode="deformable")
+        floor = {} if so_settings is not None else {"min_activation": DEFORMABLE_MIN_ACTIVATION}
+        settings = dataclasses.replace(settings, mode="deformable", **floor)
         so = static_optimization(on, kin, inp.id_result, _reserves(on, names, set(su.crossed)),
                                  settings)
         missing = [k for k in ("tf_total_n", "tf_medial_n", "tf_lateral_n")

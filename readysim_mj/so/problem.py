@@ -30,7 +30,7 @@ import time as _time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import mujoco
 import numpy as np
@@ -168,7 +168,13 @@ class SOSettings:
     longer before the polish), and ``validate so-healthy`` converged 34 of 34 frames at 75 s
     (the default since); chunk: consecutive deformable frames per warm-started chain, the unit a
     worker takes (None: ``readysim_mj.parallel.DEFAULT_CHUNK``); the results depend on it (a
-    chain's first frame starts cold), never on the executor or the worker count."""
+    chain's first frame starts cold), never on the executor or the worker count.
+
+    min_activation: the activations' lower bound (muscle tone; 0 by default, as OpenSim's SO).
+    The implant knee (DM) needs a little: its dome patella has no flexion stiffness of its own,
+    so a frame with the quadriceps off leaves the patella free to flip (measured at 3 deg knee
+    flexion with gravity: pf_flex settles at 1.05 rad with the quadriceps off, at 0.14-0.18 rad
+    with 0.5-5 % of their F0; see ``readysim_mj.so.etibia.DEFORMABLE_MIN_ACTIVATION``)."""
 
     cost: str = "activation"
     exponent: float = 2.0
@@ -189,6 +195,10 @@ class SOSettings:
     cold_start: str = "kinematics"
     frame_cpu_limit_s: float | None = 75.0
     chunk: int | None = None
+    min_activation: float = 0.0
+    # settings added after checkpoints were written, at their behaviour-preserving value: left
+    # out of the checkpoint fingerprint (readysim_mj.parallel), so those runs still resume
+    __digest_neutral__: ClassVar[dict[str, Any]] = {"min_activation": 0.0}
 
 
 @dataclass(frozen=True, eq=False)
@@ -381,6 +391,8 @@ def so_model(pkg: Any, reserves: Sequence[Reserve] | None = None,
         raise ReadySimError(f"SO solver {settings.solver!r}, expected 'auto', 'qp' or 'slsqp'")
     if settings.solver == "qp" and settings.exponent != 2:
         raise ReadySimError("the QP solver needs exponent 2")
+    if not (0.0 <= settings.min_activation < 1.0):
+        raise ReadySimError(f"SO min_activation {settings.min_activation}, expected 0 <= a < 1")
     idm = idm or id_model(pkg)
     muscles = [m for m in pkg.meta.get("muscles", []) if m.get("applies_force", True)]
     tids = []
@@ -404,7 +416,7 @@ def so_model(pkg: Any, reserves: Sequence[Reserve] | None = None,
             raise ModelError(f"reserve {r.name!r} has kind {r.kind!r}")
     locked = {c["name"] for c in pkg.meta["coordinates"] if c.get("locked", False)}
     rows = np.array([j for j, c in enumerate(idm.coordinates) if c not in locked], int)
-    lo = np.array([0.0] * len(muscles) + [r.min_control for r in reserves])
+    lo = np.array([settings.min_activation] * len(muscles) + [r.min_control for r in reserves])
     hi = np.array([1.0] * len(muscles) + [r.max_control for r in reserves])
     return SOModel(idm=idm, muscle_names=tuple(m["name"] for m in muscles),
                    tendon_ids=np.array(tids, int), params=params, reserves=reserves, rows=rows,
