@@ -305,3 +305,28 @@ def test_gait_curves_figure_from_the_so_healthy_table(tmp_path):
     (res / "so.json").write_text(json.dumps(doc))
     s = compare_dissertation(tmp_path / "out2", results_dir=res)
     assert "compare_gait_curves.png" not in s["figures"]
+
+
+def test_moment_arm_change_pct_runtime_records_and_reasons(tmp_path):
+    """The chapter 3 group change as % of the mean passive peak, so-healthy's time per iteration
+    and iterations per 13 time points, and the reasons of records no data here can reach."""
+    res = tmp_path / "r"
+    res.mkdir()
+    ch3 = {"quad_ma_rms_change_mm": 4.0, "ham_ma_rms_change_mm": 10.0,
+           **{f"ma_passive_peak_mm_{m}": 40.0 for m in ("RF", "VM", "VL", "VI")},
+           **{f"ma_passive_peak_mm_{m}": 50.0 for m in ("SM", "ST", "BFL", "BFS")}}
+    (res / "ch3.json").write_text(json.dumps({"name": "chapter3", "kind": "validate", "metrics": ch3}))
+    so = {"converged_fraction": 1.0, "cpu_s_per_iteration_median": 0.6, "iterations_mean": 20.0,
+          "total_wall_s": 100.0}
+    (res / "so.json").write_text(json.dumps({"name": "so-healthy", "kind": "validate", "metrics": so}))
+    rs = reproduce(results_dir=res)
+    got = {r.record_id: r for r in rs.computed}
+    assert got["ch3.isometric.quadriceps.mean_rms_moment_arm_change_pct"].ours == pytest.approx(10.0)
+    assert got["ch3.isometric.hamstrings.mean_rms_moment_arm_change_pct"].ours == pytest.approx(20.0)
+    assert got["ch4.runtime.per_iteration"].ours == pytest.approx(0.01)  # min
+    assert got["ch4.runtime.max_iterations"].ours == pytest.approx(260.0)
+    why = {m.record_id: m.reason for m in rs.missing}
+    assert "chair-rise" in why["ch6.finding.quadriceps_peak_deep_flexion"]
+    assert "gait only" in why["ch5.table5_1.6DOF.FE.PIV"]
+    assert "four activities" in why["ch5.table5_1.6DOF.FE.MEAN"]
+    assert "not in the shared data" in why["ch6.table6_1.subject1.femur.SI"]

@@ -594,6 +594,8 @@ def validate_so_healthy(ctx: CheckContext) -> CheckResult:
         "knee_reserve_max_nm": _reserve_peak(so, "knee_flex_r", ok),
         "knee_reserve_max_nm_all_frames": _reserve_peak(so, "knee_flex_r"),
         "iterations_median": float(np.median(so.iterations)),
+        "iterations_mean": float(np.mean(so.iterations)),
+        "cpu_s_per_iteration_median": float(np.nanmedian(so.cpu_time_s / np.maximum(so.iterations, 1))),
         # frames the passes after the chained run converged (so.deformable._passes)
         **{f"converged_by_{k}": int(sum(bool(c) and str(t).startswith(f"{k} pass")
                                         for c, t in zip(so.converged, so.status, strict=True)))

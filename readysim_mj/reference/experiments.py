@@ -448,6 +448,15 @@ def ch3_isometric(recs: dict[str, Record], res: ResultsFolder) -> list[Reproduct
         if rid in recs and v is not None:
             extra = "; peak over the protocol's angles" if "peak_moment_arm" in rid else ""
             out.append(_rep(recs[rid], float(v), None, note + extra, wall))
+    # the group's mean RMS change as % of its muscles' mean passive peak moment arm (3.4.3; the
+    # text's 6.7 % follows from its quadriceps peaks, its hamstrings' 28.0 % from neither set)
+    for group, labels, key in (("quadriceps", ("RF", "VM", "VL", "VI"), "quad_ma_rms_change_mm"),
+                               ("hamstrings", ("SM", "ST", "BFL", "BFS"), "ham_ma_rms_change_mm")):
+        peaks = [res.metric("chapter3", f"ma_passive_peak_mm_{lb}") for lb in labels]
+        rid = f"ch3.isometric.{group}.mean_rms_moment_arm_change_pct"
+        if rid in recs and m[key] is not None and None not in peaks:
+            out.append(_rep(recs[rid], 100.0 * m[key] / float(np.mean(peaks)), None,
+                            note + "; % of the mean passive peak moment arm of the group", wall))
     q, h, fl, ex = (m["quad_ma_rms_change_mm"], m["ham_ma_rms_change_mm"],
                     m["flex_torque_increase_pct"], m["ext_torque_change_pct"])
     f = recs.get("ch3.finding.hamstring_moment_arms_change_more")
@@ -488,6 +497,7 @@ def ch3_strength(recs: dict[str, Record], res: ResultsFolder) -> list[Reproducti
         "ch3.model.S1.flexion.peak_angle": "flex_peak_angle_after_deg",
         "ch3.model.S1.extension.rms_vs_mean": "ext_rms_nm",
         "ch3.model.S1.flexion.rms_vs_mean": "flex_rms_nm",
+        "ch3.discussion.S1.flexion.rms_vs_mean": "flex_rms_nm",  # the text's second value of it
     }
     out: list[Reproduction] = []
     for rid, metric in pick.items():
@@ -562,6 +572,15 @@ def ch4_gait_loads(recs: dict[str, Record], res: ResultsFolder) -> list[Reproduc
         for rid in rids:
             if rid in recs:
                 out.append(_rep(recs[rid], (v, 100.0 - v), None, note, wall))
+    # run time per SO iteration (ours: one linearisation of the deformable frame, CPU) and the
+    # iterations of the dissertation's 13 time points (ours: the mean per frame x 13)
+    per_it, it_mean = res.metric(key, "cpu_s_per_iteration_median"), res.metric(key, "iterations_mean")
+    for rid, v, how in (("ch4.runtime.per_iteration", None if per_it is None else per_it / 60.0,
+                         "CPU per linearisation of a frame (median)"),
+                        ("ch4.runtime.max_iterations", None if it_mean is None else 13.0 * it_mean,
+                         "mean linearisations per frame x 13 time points")):
+        if rid in recs and v is not None:
+            out.append(_rep(recs[rid], v, None, f"{note}; ours: {how}", wall))
     cto, chs = (res.metric(key, m) for m in GAIT_SPLITS)
     f = recs.get("ch4.finding.gait_ml_shift_medial")
     if f is not None and cto is not None and chs is not None:
@@ -586,30 +605,51 @@ RESULT_EXPERIMENTS: tuple[ResultExperiment, ...] = (ch5_knee_kinematics, ch3_iso
 EXPERIMENTS: tuple[Experiment, ...] = (table3_1_parameters, run_experiments)
 
 
+FLUORO_ONLY_GAIT = ("the shared fluoroscopy holds DM's gait only: no extension, pivot or "
+                    "step-down trials")
+NOT_SHARED_SUBJECTS = "the dissertation's subjects' marker trials are not in the shared data"
+
+
 def _reason(r: Record) -> str:
+    """Why a record has no number of ours (the first rule that matches)."""
     rid = r.id
-    if rid.startswith("ch3.table3_1.S2"):
-        return "model S2's own tendon slack length: the default model carries S1's"
-    if rid.startswith("ch3.table3_1"):
-        return "muscle not in the default model"
-    if rid.startswith("ch3.") and ("moment_arm" in rid or "torque" in rid or "deformable" in rid):
-        return ("needs isometric/passive knee experiments at the dissertation's angles with "
-                "strength calibration (muscles issue)")
-    if rid.startswith("ch5."):
-        return "needs the fluoroscopy cohort's knee-model comparison (ik-fluoro) per model/DOF"
-    if rid.startswith("ch6.table6_1") or "scale_factors" in rid:
-        return "needs scale factors of the dissertation's subjects (scale-identity on shared data)"
-    if "chair" in rid:
-        return "no chair-rise trial in the shared data (gait only: lenhart2015 overground_17, DM og3-og6)"
-    if ".emg." in rid:
-        return "the subjects' EMG timing (a measurement of theirs; our gait trial has no EMG)"
-    if "runtime" in rid:
-        return "needs a pipeline run folder (--run) with stage times"
-    if r.kind == "finding":
-        return "no experiment checks this finding yet"
-    if "protocol" in rid:
-        return "protocol parameter (input of the dissertation's study, no output of ours)"
-    return "no experiment of ours computes this quantity yet"
+    rules: tuple[tuple[bool, str], ...] = (
+        ("chair" in rid or r.condition.get("activity") == "chair rise", "no chair-rise trial in the shared data (gait only: lenhart2015 "
+                         "overground_17, DM og3-og6)"),
+        (".emg." in rid, "the subjects' EMG timing (a measurement of theirs; our gait trial has no EMG)"),
+        ("protocol" in rid, "protocol parameter (input of the dissertation's study, no output of ours)"),
+        (rid.startswith("ch3.table3_1.S2"), "model S2's own tendon slack length: the default model "
+                                            "carries S1's"),
+        (rid.startswith("ch3.table3_1"), "muscle not in the default model"),
+        (rid.startswith("ch3.exp."), "the dissertation's dynamometer measurement of its 12 subjects "
+                                     "(our strength target is the Anderson 2007 curves)"),
+        (rid.startswith("ch3.model.S2"), "model S2 (the dissertation's second knee) is not in the "
+                                         "shared data; the default model is S1's"),
+        ("muscle_force_change_30deg" in rid, "validate chapter3 reports the flexors' force summed "
+                                             "over the angles, not at 30 deg"),
+        ("sensitivity" in rid, "the +-5 deg IE sensitivity run is not part of validate chapter3"),
+        ("max_moment_arm_change_range" in rid, "validate chapter3 does not report the per-muscle "
+                                               "change of the maximum moment arm"),
+        (rid == "ch3.finding.model_within_one_sd", "needs the cohort's SD curves (the text gives "
+                                                   "no numbers for them)"),
+        (rid.startswith("ch5.") and rid.rsplit(".", 1)[-1] in ("EXT", "PIV", "STEPD"), FLUORO_ONLY_GAIT),
+        (rid.startswith(("ch5.max_mean_error", "ch5.abstract", "ch5.mean_error")) or
+         (rid.startswith("ch5.") and rid.endswith(".MEAN")),
+         "a maximum or mean over the dissertation's four activities; " + FLUORO_ONLY_GAIT),
+        (rid.startswith(("ch5.table5_2", "ch5.spline")), "the dissertation cohort's in vivo splines "
+                                                         "(its fluoroscopy is not in the shared data)"),
+        (rid.startswith(("ch6.table6_1", "appC.tutorial")) or "scale_factors" in rid,
+         NOT_SHARED_SUBJECTS + " (their scale factors)"),
+        ("min_marker_rmse" in rid, NOT_SHARED_SUBJECTS + " (our IK RMSE range: ch6.ik.marker_rmse_range)"),
+        (rid == "ch6.ik.marker_weight.bony", "IK protocol weight (an input; the built-in model's "
+                                            "marker set gives these markers the same weight 5)"),
+        (rid == "ch6.runtime.user_setup", "a person's set-up time, not a computed quantity"),
+        ("runtime" in rid and "iteration" in rid, "iteration counts of the dissertation's IK/SO "
+                                                  "loop; our run folder records stage times only"),
+        ("runtime" in rid, "needs a pipeline run folder (--run) with stage times"),
+        (r.kind == "finding", "no experiment checks this finding yet"),
+    )
+    return next((why for hit, why in rules if hit), "no experiment of ours computes this quantity yet")
 
 
 def reproduce(records: Sequence[Record] | None = None, run_dir: str | Path | None = None,
