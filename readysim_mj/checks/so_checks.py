@@ -645,6 +645,7 @@ def _deformable_bench(ctx: CheckContext) -> dict[str, Any]:
 
     from readysim_mj.so import SOSettings
     from readysim_mj.so.deformable import deformable_frames
+    from readysim_mj.so.etibia import DEFORMABLE_MIN_ACTIVATION
 
     pkg = _converted(ctx, DM_DIR, "DM")
     root = ctx.require_data() / DM_DIR
@@ -652,7 +653,8 @@ def _deformable_bench(ctx: CheckContext) -> dict[str, Any]:
     inp = _stance_inputs(pkg, root / f"{DM_TRIAL}_new.trc", root / f"{DM_TRIAL}_external_loads.xml",
                          "calcn_r", n, 1)
     kin, idr = inp["kin"], inp["id"]
-    st = SOSettings(mode="deformable")
+    # the implant knee's activation floor, as so-etibia's deformable mode (its dome patella)
+    st = SOSettings(mode="deformable", min_activation=DEFORMABLE_MIN_ACTIVATION)
     chunk = max(1, (kin.n + 1) // 2)
     t0 = time.perf_counter()
     run_s, _ = deformable_frames(pkg, kin, idr, None, st, chunk=chunk)
