@@ -635,3 +635,36 @@ def test_gait_metrics_on_a_synthetic_stance() -> None:
     assert m["acl_peak_n_ss"] == pytest.approx(15.0 * 0.7) and m["pcl_peak_n_ss"] == pytest.approx(7.0)
     so.tf_total_bw = np.linspace(1.0, 3.0, n)  # rising through stance: one peak
     assert _gait_metrics(so, (0.0, 1.0), ev, "_r")["tf_two_peaks"] is False
+
+
+def test_in_memory_strength_edit_reaches_the_workers(tmp_path: Path) -> None:
+    """A package on disk whose muscles are made stronger in memory (as so-etibia's strength
+    factor): its deformable frames, run through the workers that load the package from disk,
+    use the edited strength (the same activations as the in-memory serial path), unlike the
+    unedited package; no edit keeps the task arguments of the package as it is on disk."""
+    import copy
+    from dataclasses import replace
+
+    import readysim_mj.so.deformable as deformable
+    from readysim_mj.mjcf.package import load_package, write_package
+
+    src = _slider_pendulum()
+    pkg = load_package(write_package(src.spec, src.meta, tmp_path / "pkg"))
+    assert deformable._muscle_overrides(pkg) == {}
+    assert len(deformable.deformable_task(pkg.path, None, SOSettings()).init_args) == 3
+    meta = copy.deepcopy(pkg.meta)
+    for mu in meta["muscles"]:
+        mu["max_isometric_force"] *= 2.0
+    strong = replace(pkg, meta=meta)
+    over = deformable._muscle_overrides(strong)
+    assert set(over) == {"flexor", "extensor"} and all(set(v) == {"max_isometric_force"} for v in over.values())
+    kin = _kin(2)
+    idr = inverse_dynamics(pkg, kin)
+    st = SOSettings(mode="deformable")
+    base, _ = deformable.deformable_frames(pkg, kin, idr, None, st)
+    edited, _ = deformable.deformable_frames(strong, kin, idr, None, st)
+    memory, _ = deformable.deformable_frames(replace(strong, path=None), kin, idr, None, st)
+    assert all(bool(r["converged"]) for r in (*edited.results, *memory.results))
+    for e, m, b in zip(edited.results, memory.results, base.results, strict=True):
+        np.testing.assert_allclose(e["activation"], m["activation"], atol=1e-6)
+        assert float(np.max(e["activation"])) < 0.75 * float(np.max(b["activation"]))

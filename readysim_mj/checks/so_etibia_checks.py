@@ -8,10 +8,14 @@ heel strike to right heel strike from the plates, 20 N threshold), time-normalis
   coordinates functions of flexion (passive equilibrium, smoothed), ID, rigid SO (stress cost,
   p = 2), contact force as the knee's joint reaction split medial/lateral by moment balance
   about the femoral condyles' contact points (:mod:`readysim_mj.so.reaction`);
-- ``deformable``: the SO's own contact force with the secondary coordinates in equilibrium,
-  when ``SOSettings(mode="deformable")`` exists (detected by a two-frame probe), on
-  ``deformable_frames`` frames a trial (option; 6, quick 3); it is the mode judged when at least
-  ``MIN_CONVERGED`` of its frames converged, else it is reported and the rigid mode judged.
+- ``deformable``: the SO's own contact force with the secondary coordinates in equilibrium
+  (``SOSettings(mode="deformable")``, activations >= ``DEFORMABLE_MIN_ACTIVATION``: the dome
+  patella), over the whole cycle at every ``deformable_step``-th marker frame (option; default
+  ``DEFORMABLE_STEP``: 20 Hz of the 120 Hz markers, the dissertation's 5-20 Hz), or on
+  ``deformable_frames`` frames a trial spread evenly (option; quick: 3), interpolated to the 101
+  points; options ``executor``, ``workers``, ``chunk`` as for the SO; it is the mode judged when
+  at least ``MIN_CONVERGED`` of its frames converged, else it is reported and the rigid mode
+  judged.
 
 The one calibrated parameter, a strength factor on the knee-crossing muscles, is chosen on og3
 and og4 only (grid ``STRENGTH_FACTORS``, least total + medial RMSE); og5 and og6 are held out and
@@ -35,6 +39,7 @@ HELD_OUT = ("og5", "og6")
 QUICK_TRIALS = ("og5",)
 PARTS = ("total", "medial", "lateral")
 MIN_CONVERGED = 0.5  # the deformable mode is judged when at least this share of frames converged
+DEFORMABLE_STEP = 6  # marker frames per deformable SO frame: 20 Hz of the 120 Hz markers
 ANCHORS = [
     "anchor: Thelen et al. 2014 (J Biomech Eng 136:021033, concurrent musculoskeletal and knee "
     "contact on the Grand Challenge data): RMSE 0.26 / 0.42 / 0.51 BW medial / lateral / total",
@@ -125,7 +130,9 @@ def _baseline(trials: list[Any], suffix: str = "") -> dict[str, float]:
           "(og3-og6; calibrated on og3-og4, judged on og5-og6)")
 def validate_so_etibia(ctx: CheckContext) -> CheckResult:
     """Predicted tibiofemoral contact force (rigid reaction; deformable when available) vs eTibia."""
+    from readysim_mj.so import SOSettings
     from readysim_mj.so.etibia import (
+        DEFORMABLE_MIN_ACTIVATION,
         STRENGTH_FACTORS,
         TRIALS,
         calibrate_knee_strength,
@@ -165,24 +172,34 @@ def validate_so_etibia(ctx: CheckContext) -> CheckResult:
     modes_run = ["rigid"]
     if deformable_available():
         t0 = time.perf_counter()
-        nfr = int(ctx.options.get("deformable_frames", 3 if ctx.quick else 6))
+        o = ctx.options
+        nfr = int(o["deformable_frames"]) if "deformable_frames" in o else (3 if ctx.quick else None)
+        dstep = int(o.get("deformable_step", DEFORMABLE_STEP))
+        dset = SOSettings(cost="stress", exponent=2.0, min_activation=DEFORMABLE_MIN_ACTIVATION,
+                          executor=str(o.get("executor", "serial")),
+                          workers=int(o["workers"]) if "workers" in o else None,
+                          chunk=int(o["chunk"]) if "chunk" in o else None)
         try:
             # probe on the first and last frame of one trial: does the result carry tf_*?
             probe = trial_inputs(su, names[0], "deformable", quick=True, frames=2)
             tp = time.perf_counter()
-            predict(su, probe, knee_strength=factor)
+            predict(su, probe, knee_strength=factor, so_settings=dset)
             per_frame = (time.perf_counter() - tp) / max(probe.kin.n, 1)
             notes.append(f"deformable probe: {probe.kin.n} frames, {per_frame:.2f} s a frame")
             dtr = []
             for n in names:
-                inp = trial_inputs(su, n, "deformable", quick=ctx.quick, frames=nfr)
-                dtr.append(predict(su, inp, knee_strength=factor))
+                inp = (trial_inputs(su, n, "deformable", quick=ctx.quick, frames=nfr) if nfr is not None
+                       else trial_inputs(su, n, "deformable", step=dstep))
+                dtr.append(predict(su, inp, knee_strength=factor, so_settings=dset))
             by_mode["deformable"] = dtr
             modes_run.append("deformable")
             times["deformable"] = time.perf_counter() - t0
-            notes.append(f"deformable: {nfr} frames a trial solved (evenly over the cycle; option "
-                         "deformable_frames), interpolated to 101 points; knee-muscle strength "
-                         f"factor {factor:g} from the rigid calibration")
+            metrics["deformable_frames_total"] = int(sum(t.frames for t in dtr))
+            how = (f"{nfr} frames a trial (evenly over the cycle; option deformable_frames)" if nfr is not None
+                   else f"the whole cycle at every {dstep}th marker frame (option deformable_step)")
+            notes.append(f"deformable: {how}, interpolated to 101 points; activations >= "
+                         f"{DEFORMABLE_MIN_ACTIVATION:g}; knee-muscle strength factor {factor:g} from "
+                         f"the rigid calibration; executor {dset.executor}")
         except (ReadySimError, ValueError, RuntimeError, np.linalg.LinAlgError) as e:
             notes.append(f"deformable mode offered but did not run: {type(e).__name__}: {str(e)[:300]}")
     else:

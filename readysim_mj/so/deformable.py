@@ -156,6 +156,7 @@ two, else MuJoCo's contact of the model's pairs (every explicit pair).
 
 from __future__ import annotations
 
+import copy
 import logging
 import math
 import os
@@ -1426,22 +1427,55 @@ def _frame_result(dm: DeformableModel, x: np.ndarray, F: np.ndarray, qs: np.ndar
 # ------------------------------------------------------------------------------- frame task
 
 
-def deformable_task(package_path: str | Path, reserves: Sequence[Any] | None, settings: Any) -> Any:
-    """The deformable SO as a :class:`readysim_mj.parallel.FrameTask`: frames {q, qdot, tau}."""
+def deformable_task(package_path: str | Path, reserves: Sequence[Any] | None, settings: Any,
+                    muscle_overrides: Mapping[str, Mapping[str, float]] | None = None) -> Any:
+    """The deformable SO as a :class:`readysim_mj.parallel.FrameTask`: frames {q, qdot, tau}.
+    ``muscle_overrides``: {muscle: {metadata field: value}} the workers put over the package they
+    load (an in-memory edit of its muscles, e.g. a strength factor); none: the arguments (and
+    so the checkpoints' fingerprint) are those of a package used as it is on disk."""
     from readysim_mj.parallel import FrameTask
 
+    args: tuple[Any, ...] = (str(package_path), None if reserves is None else tuple(reserves), settings)
+    if muscle_overrides:
+        args += ({m: dict(v) for m, v in sorted(muscle_overrides.items())},)
     return FrameTask("readysim_mj.so.deformable:deformable_frame",
-                     "readysim_mj.so.deformable:deformable_init",
-                     (str(package_path), None if reserves is None else tuple(reserves), settings),
-                     "so-deformable")
+                     "readysim_mj.so.deformable:deformable_init", args, "so-deformable")
 
 
-def deformable_init(package_path: str, reserves: Sequence[Any] | None, settings: Any) -> tuple[Any, Any]:
-    """Worker state: (DeformableModel, scratch MjData), the package loaded once per worker."""
+def deformable_init(package_path: str, reserves: Sequence[Any] | None, settings: Any,
+                    muscle_overrides: Mapping[str, Mapping[str, float]] | None = None) -> tuple[Any, Any]:
+    """Worker state: (DeformableModel, scratch MjData), the package loaded once per worker (its
+    muscles' metadata updated by ``muscle_overrides``)."""
     from readysim_mj.mjcf.package import load_package
 
-    dm = deformable_model(load_package(package_path), reserves, settings)
+    pkg = load_package(package_path)
+    if muscle_overrides:
+        meta = copy.deepcopy(pkg.meta)
+        for mu in meta.get("muscles", []):
+            mu.update(muscle_overrides.get(mu["name"], {}))
+        pkg = replace(pkg, meta=meta)
+    dm = deformable_model(pkg, reserves, settings)
     return dm, mujoco.MjData(dm.som.idm.model)
+
+
+def _muscle_overrides(pkg: Any) -> dict[str, dict[str, Any]]:
+    """The muscle metadata of the in-memory ``pkg`` that differs from its package on disk
+    (numbers only), so the workers, which load the package from disk, use the edited values."""
+    import json
+
+    try:
+        disk = json.loads((Path(pkg.path) / "readysim.json").read_text()).get("muscles", [])
+    except (OSError, ValueError) as e:
+        raise ReadySimError(f"cannot read the package's metadata ({e})", Path(pkg.path) / "readysim.json") from e
+    on_disk = {m.get("name"): m for m in disk}
+    out: dict[str, dict[str, Any]] = {}
+    for mu in pkg.meta.get("muscles", []):
+        ref = on_disk.get(mu.get("name"), {})
+        diff = {k: v for k, v in mu.items() if isinstance(v, int | float) and not isinstance(v, bool)
+                and ref.get(k) != v}
+        if diff:
+            out[mu["name"]] = diff
+    return out
 
 
 def deformable_frame(state: tuple[Any, Any], frame: Mapping[str, np.ndarray],
@@ -1603,7 +1637,7 @@ def deformable_frames(pkg: Any, kin: Any, id_result: Any, reserves: Sequence[Any
               for i in range(kin.n)]
     path = getattr(pkg, "path", None)
     if path is not None and (Path(path) / "readysim.json").is_file():
-        task = deformable_task(path, reserves, settings)
+        task = deformable_task(path, reserves, settings, _muscle_overrides(pkg))
         run = run_frames(task, frames, executor=settings.executor, workers=settings.workers,
                          out_dir=out_dir, resume=resume, progress=progress, chunk=chunk)
         dm = deformable_model(pkg, reserves, settings)
