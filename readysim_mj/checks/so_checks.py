@@ -12,6 +12,7 @@ runs in this process on the same inputs and time range.
 
 from __future__ import annotations
 
+import re
 import tempfile
 import time
 import xml.etree.ElementTree as ET
@@ -455,8 +456,6 @@ TWO_PEAK_DIP = 0.9  # the TF curve has two peaks when it dips below 90 % of the 
 def _group_columns(muscle_names: Any, side: str) -> dict[str, list[int]]:
     """GAIT_GROUPS -> the indices of ``muscle_names`` (those ending in ``side``) in each group
     present; a muscle's stem is its name without the side suffix and bundle number."""
-    import re
-
     stems = [re.sub(r"\d+$", "", n[: -len(side)]) if n.endswith(side) else None for n in muscle_names]
     cols = {g: [j for j, s in enumerate(stems) if s in members] for g, members in GAIT_GROUPS.items()}
     return {g: c for g, c in cols.items() if c}
