@@ -330,3 +330,24 @@ def test_moment_arm_change_pct_runtime_records_and_reasons(tmp_path):
     assert "gait only" in why["ch5.table5_1.6DOF.FE.PIV"]
     assert "four activities" in why["ch5.table5_1.6DOF.FE.MEAN"]
     assert "not in the shared data" in why["ch6.table6_1.subject1.femur.SI"]
+
+
+def test_chapter4_records_prefer_the_chapter4_protocol_run(tmp_path):
+    """A so-healthy run with the chapter 4 protocol (metric variant 'ch4') is kept beside the
+    stance run, not over it: chapter 4's records take its numbers, chapter 6's the stance run's;
+    an unconverged chapter 4 run falls back to the stance run."""
+    res = tmp_path / "r"
+    res.mkdir()
+    stance = {"converged_fraction": 1.0, "tf_peak_bw_ss": 3.0, "pf_peak_bw": 0.5, "total_wall_s": 10.0}
+    (res / "a.json").write_text(json.dumps({"name": "so-healthy", "kind": "validate", "metrics": stance}))
+    ch4 = {"variant": "ch4", "converged_fraction": 1.0, "tf_peak_bw_ss": 4.0, "pf_peak_bw": 0.9,
+           "total_wall_s": 5.0}
+    (res / "b.json").write_text(json.dumps({"name": "so-healthy", "kind": "validate", "metrics": ch4}))
+    got = {r.record_id: r for r in reproduce(results_dir=res).computed}
+    assert got["ch4.S1.gait.tf_contact.peak"].ours == pytest.approx(400.0)
+    assert "chapter 4 protocol" in got["ch4.S1.gait.tf_contact.peak"].note
+    assert got["ch6.subject1.gait.pf_contact.peak"].ours == pytest.approx(50.0)  # the stance run's
+    ch4["converged_fraction"] = 0.5
+    (res / "b.json").write_text(json.dumps({"name": "so-healthy", "kind": "validate", "metrics": ch4}))
+    got = {r.record_id: r for r in reproduce(results_dir=res).computed}
+    assert got["ch4.S1.gait.tf_contact.peak"].ours == pytest.approx(300.0)

@@ -231,6 +231,19 @@ def test_so_healthy_quick(shared_data: Path) -> None:
     assert m["ligament_total_peak_n"] > 0.0
 
 
+@pytest.mark.slow
+def test_so_healthy_chapter4_protocol_quick(shared_data: Path) -> None:
+    """protocol=ch4: time points from contralateral toe-off to heel strike, stress cubed."""
+    from readysim_mj.checks.registry import CheckContext
+    from readysim_mj.checks.so_checks import validate_so_healthy
+
+    res = validate_so_healthy(CheckContext(data_dir=shared_data, options={"protocol": "ch4"}, quick=True))
+    m, rows = res.metrics, res.tables["frames"]
+    assert m["variant"] == "ch4" and m["frames"] == 3
+    assert rows[0]["time"] == pytest.approx(m["cto_s"], abs=0.006)
+    assert rows[-1]["time"] == pytest.approx(m["chs_s"], abs=0.006)
+
+
 def test_methods_agree_and_bad_method_raises(monkeypatch: pytest.MonkeyPatch) -> None:
     """The 'equilibrate' alternation, the 'reduced' SLSQP, the default 'polished' (the two in
     turn), the 'trust' SQP and the plain SQP find the same frame on the slider pendulum once the trust method's primary band is narrow; with its

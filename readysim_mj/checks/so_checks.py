@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from readysim_mj.checks.registry import CheckContext, CheckResult, register
-from readysim_mj.errors import DataMissingError
+from readysim_mj.errors import DataMissingError, ReadySimError
 
 TRIAL_DIR = "opensim_gait10dof18musc"
 MODEL = "subject01.osim"
@@ -349,10 +349,11 @@ def _converted(ctx: CheckContext, folder: str, model: str) -> Any:
 
 
 def _stance_inputs(pkg: Any, trc: Path, xml: Path, side_body: str, n_frames: int | None,
-                   step: int, pad_s: float = 0.06) -> dict[str, Any]:
+                   step: int, pad_s: float = 0.06, single_support: bool = False) -> dict[str, Any]:
     """IK (run_ik, padded around the stance) -> 6 Hz kinematics of the first stance of
     ``side_body`` (vertical ground force > 20 N), every ``step``-th frame (or ``n_frames``
-    spread over the stance) -> loads -> inverse dynamics."""
+    spread over the stance) -> loads -> inverse dynamics. ``single_support``: ``n_frames``
+    evenly from contralateral toe-off to heel strike instead (chapter 4's time points)."""
     from readysim_mj.ik.solve import run_ik
     from readysim_mj.io.table import Table
     from readysim_mj.io.trc import read_trc
@@ -373,22 +374,33 @@ def _stance_inputs(pkg: Any, trc: Path, xml: Path, side_body: str, n_frames: int
     brk = np.flatnonzero(np.diff(on) > 1)
     seg = on[: brk[0] + 1] if brk.size else on
     t0, t1 = float(t_all[seg[0]]), float(t_all[seg[-1]])
+    events = _contralateral_events(ld, t_all, side_body, (t0, t1))
     ik = run_ik(pkg, trial, time_range=(t0 - pad_s, t1 + pad_s))
     tab = Table(columns=["time", *ik.coordinates], data=np.column_stack([ik.time, ik.q]),
                 header={"name": "IK"}, in_degrees=False)
-    if n_frames is not None:
-        nst = int(np.sum((ik.time >= t0) & (ik.time <= t1)))
-        step = max(1, nst // max(n_frames, 1))
-    kin = prepare_kinematics(tab, pkg.meta, cutoff_hz=CUTOFF_HZ, time_range=(t0, t1), step=step)
-    if n_frames is not None and kin.n > n_frames:
+    if single_support:
         from dataclasses import replace
 
-        kin = replace(kin, time=kin.time[:n_frames], q=kin.q[:n_frames],
-                      qdot=kin.qdot[:n_frames], qddot=kin.qddot[:n_frames])
+        if events["cto"] is None or events["chs"] is None or n_frames is None:
+            raise DataMissingError(f"no single support (contralateral toe-off and heel strike) "
+                                   f"within the stance of {side_body} in {xml}")
+        kin = prepare_kinematics(tab, pkg.meta, cutoff_hz=CUTOFF_HZ, step=1,
+                                 time_range=(events["cto"], events["chs"]))
+        idx = np.unique(np.round(np.linspace(0, kin.n - 1, n_frames)).astype(int))
+        kin = replace(kin, time=kin.time[idx], q=kin.q[idx], qdot=kin.qdot[idx], qddot=kin.qddot[idx])
+    else:
+        if n_frames is not None:
+            nst = int(np.sum((ik.time >= t0) & (ik.time <= t1)))
+            step = max(1, nst // max(n_frames, 1))
+        kin = prepare_kinematics(tab, pkg.meta, cutoff_hz=CUTOFF_HZ, time_range=(t0, t1), step=step)
+        if n_frames is not None and kin.n > n_frames:
+            from dataclasses import replace
+
+            kin = replace(kin, time=kin.time[:n_frames], q=kin.q[:n_frames],
+                          qdot=kin.qdot[:n_frames], qddot=kin.qddot[:n_frames])
     loads = read_loads(xml, kin.time, bodies, threshold_n=STANCE_THRESHOLD_N)
     idr = inverse_dynamics(pkg, kin, loads)
-    return {"kin": kin, "loads": loads, "id": idr, "stance": (t0, t1),
-            "events": _contralateral_events(ld, t_all, side_body, (t0, t1)),
+    return {"kin": kin, "loads": loads, "id": idr, "stance": (t0, t1), "events": events,
             "ik_rms_max_mm": float(1e3 * np.nanmax(ik.rms))}
 
 
@@ -450,6 +462,7 @@ GAIT_GROUPS: dict[str, tuple[str, ...]] = {
     "iliopsoas": ("iliacus", "psoas"),
     "gluteus_maximus": ("glmax",),
 }
+CH4_TIME_POINTS = 7  # the dissertation's gait time points (4.3.3), contralateral toe-off to heel strike
 TWO_PEAK_DIP = 0.9  # the TF curve has two peaks when it dips below 90 % of the smaller one between them
 
 
@@ -528,7 +541,10 @@ def validate_so_healthy(ctx: CheckContext) -> CheckResult:
     IK (run_ik), 6 Hz kinematics, inverse dynamics with the force plates, deformable SO.
     Options: executor, workers, chunk, frame_cpu_limit_s, step (marker frames per SO frame),
     out_dir (the result's STO/CSV/JSON), checkpoints=DIR (the per-frame checkpoints, so a
-    killed validation continues with resume=1), work_dir (the converted package)."""
+    killed validation continues with resume=1), work_dir (the converted package).
+    protocol=ch4: the dissertation's chapter 4 protocol instead (4.3.3): CH4_TIME_POINTS time
+    points evenly from contralateral toe-off to heel strike, the cost sum (F/PCSA)^3; its result
+    is filed as ``so-healthy@ch4`` (metric ``variant``) beside the stance run."""
     from readysim_mj.parallel import DEFAULT_CHUNK
     from readysim_mj.so import SOSettings, static_optimization
 
@@ -536,8 +552,14 @@ def validate_so_healthy(ctx: CheckContext) -> CheckResult:
     pkg = _converted(ctx, LENHART_DIR, "lenhart2015")
     root = ctx.require_data() / LENHART_DIR
     step = int(ctx.options.get("step", 4))  # 200 Hz markers -> 50 Hz
+    protocol = str(ctx.options.get("protocol", "stance"))
+    if protocol not in ("stance", "ch4"):
+        raise ReadySimError(f"so-healthy protocol {protocol!r}, expected 'stance' or 'ch4'")
+    ch4 = protocol == "ch4"
+    n_pts = (3 if ctx.quick else CH4_TIME_POINTS) if ch4 else (4 if ctx.quick else None)
     inp = _stance_inputs(pkg, root / f"{LENHART_TRIAL}.trc", root / f"{LENHART_TRIAL}_ext_loads.xml",
-                         "calcn_r", 4 if ctx.quick else None, step)
+                         "calcn_r", n_pts, step, single_support=ch4)
+    cost = {"cost": "stress", "exponent": 3.0} if ch4 else {}
     budget = ctx.options.get("frame_cpu_limit_s")
     # the chain length (frames per warm-started chain, the parallel unit): the package default
     # (32) by default. Two chains of 17 would keep a 2-worker pool busy, but measured with
@@ -547,7 +569,7 @@ def validate_so_healthy(ctx: CheckContext) -> CheckResult:
     chunk = int(ctx.options["chunk"]) if "chunk" in ctx.options else None
     settings = SOSettings(mode="deformable", executor=str(ctx.options.get("executor", "serial")),
                           workers=int(ctx.options["workers"]) if "workers" in ctx.options else None,
-                          chunk=chunk,
+                          chunk=chunk, **cost,
                           **({} if budget is None else {"frame_cpu_limit_s": float(budget)}))
     t_so = time.perf_counter()
     resume = str(ctx.options.get("resume", "0")).lower() in ("1", "true", "yes")
@@ -567,6 +589,7 @@ def validate_so_healthy(ctx: CheckContext) -> CheckResult:
     ok = so.converged
     tf_bw = peak(so.tf_total_bw, ok)  # converged frames only: an unconverged frame is no result
     metrics: dict[str, Any] = {
+        **({"variant": "ch4"} if ch4 else {}),
         "frames": int(so.time.shape[0]),
         "stance_s": list(inp["stance"]),
         "body_weight_n": bw,
@@ -627,8 +650,9 @@ def validate_so_healthy(ctx: CheckContext) -> CheckResult:
         thresholds={"tf_peak_bw": (">=", 2.0), "tf_peak_bw_upper": ("<=", 4.5),
                     "converged_fraction": (">=", 0.98)},
         notes=[f"right stance {inp['stance'][0]:.3f}-{inp['stance'][1]:.3f} s (calcn_r vertical "
-               f"force > {STANCE_THRESHOLD_N:g} N), every {step}th 200 Hz frame"
-               + (" (quick: 4 frames)" if ctx.quick else ""),
+               f"force > {STANCE_THRESHOLD_N:g} N), "
+               + (f"protocol ch4: {so.time.shape[0]} time points from CTO to CHS, cost sum (F/PCSA)^3"
+                  if ch4 else f"every {step}th 200 Hz frame" + (" (quick: 4 frames)" if ctx.quick else "")),
                "secondary equilibrium tolerances (SOSettings.eq_tol_force / eq_tol_torque) and "
                "primary residual_tol decide 'converged'; unconverged frames report their best "
                "iterate, flagged; tf/pf peaks are over converged frames (NaN when none), "

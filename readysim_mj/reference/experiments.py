@@ -281,7 +281,8 @@ def run_experiments(recs: dict[str, Record], run: RunFolder | None) -> list[Repr
 class ResultsFolder:
     """JSON documents written by ``readysim-mj validate|bench NAME --json FILE`` in one folder,
     by check name (benchmarks as ``bench:NAME``; a check whose metrics name a ``model`` also as
-    ``NAME@MODEL``); the newest file wins for a repeated name."""
+    ``NAME@MODEL``, one whose metrics name a ``variant`` (another protocol) only as
+    ``NAME@VARIANT``); the newest file wins for a repeated name."""
 
     path: Path
     docs: dict[str, dict[str, Any]]
@@ -323,6 +324,10 @@ def read_results_folder(path: str | Path) -> ResultsFolder:
             continue
         doc["_file"] = f.name
         key = doc["name"] if doc.get("kind", "validate") == "validate" else f"bench:{doc['name']}"
+        variant = doc["metrics"].get("variant")
+        if isinstance(variant, str):  # a check run with another protocol: kept apart
+            docs[f"{key}@{variant}"] = doc
+            continue
         docs[key] = doc
         model = doc["metrics"].get("model")
         if isinstance(model, str):  # checks run per model (strength) are also kept per model
@@ -547,55 +552,70 @@ def ch4_gait_loads(recs: dict[str, Record], res: ResultsFolder) -> list[Reproduc
     """Gait stance muscle and knee loads from ``validate so-healthy`` (lenhart2015
     overground_17, deformable SO) against the dissertation's models S1/S2 (ch4) and subjects
     (ch6), and the two gait findings (the medial shift of the TF contact from CTO to CHS, the
-    two-peak TF curve); only when the run converged on at least 98 % of its frames."""
-    key = "so-healthy"
-    conv = res.metric(key, "converged_fraction")
-    if conv is None or conv < GAIT_MIN_CONVERGED:
-        return []
-    resumed = res.flag(key, "resumed") is True
-    # a resumed run times the reload of its checkpoints, not the frames: no wall time then
-    wall = float("nan") if resumed else (res.metric(key, "total_wall_s") or 0.0)
-    note = (f"lenhart2015 overground_17 stance, deformable SO{' (resumed from checkpoints)' if resumed else ''};"
-            f" {res.source(key)}")
-    out: list[Reproduction] = []
-    for metric, (rids, f) in GAIT_LOADS.items():
-        v = res.metric(key, metric)
-        if v is None:
-            continue
-        for rid in rids:
-            if rid in recs:
-                out.append(_rep(recs[rid], v * f, None, note, wall))
-    for metric, rids in GAIT_SPLITS.items():
-        v = res.metric(key, metric)
-        if v is None:
-            continue
-        for rid in rids:
-            if rid in recs:
-                out.append(_rep(recs[rid], (v, 100.0 - v), None, note, wall))
-    # run time per SO iteration (ours: one linearisation of the deformable frame, CPU) and the
-    # iterations of the dissertation's 13 time points (ours: the mean per frame x 13)
-    per_it, it_mean = res.metric(key, "cpu_s_per_iteration_median"), res.metric(key, "iterations_mean")
-    for rid, v, how in (("ch4.runtime.per_iteration", None if per_it is None else per_it / 60.0,
-                         "CPU per linearisation of a frame (median)"),
-                        ("ch4.runtime.max_iterations", None if it_mean is None else 13.0 * it_mean,
-                         "mean linearisations per frame x 13 time points")):
-        if rid in recs and v is not None:
-            out.append(_rep(recs[rid], v, None, f"{note}; ours: {how}", wall))
-    cto, chs = (res.metric(key, m) for m in GAIT_SPLITS)
-    f = recs.get("ch4.finding.gait_ml_shift_medial")
-    if f is not None and cto is not None and chs is not None:
-        out.append(_rep(f, (cto, chs), chs > cto and chs > 50.0,
-                        note + "; ours: medial share at CTO, at CHS (%); holds: it grows and ends "
-                        "above 50 %", wall))
+    two-peak TF curve). Chapter 4's records come from the run with its protocol
+    (``so-healthy@ch4``: 7 time points CTO..CHS, stress cubed) when there is one, else from the
+    stance run's single-support metrics; chapter 6's from the stance run. A run counts only
+    when it converged on at least 98 % of its frames."""
     from readysim_mj.checks.so_checks import TWO_PEAK_DIP  # the verdict's own bar
 
-    two = res.flag(key, "tf_two_peaks")
-    p1, dip, p2 = (res.metric(key, m) for m in ("tf_peak1_bw", "tf_dip_bw", "tf_peak2_bw"))
-    f = recs.get("ch6.finding.gait_tf_two_peaks")
-    if f is not None and two is not None and None not in (p1, dip, p2):
-        out.append(_rep(f, (100.0 * p1, 100.0 * dip, 100.0 * p2), two,
-                        note + "; ours: first peak, dip, second peak (%BW); holds: the dip is below "
-                        f"{100 * TWO_PEAK_DIP:g} % of the smaller peak", wall))
+    def usable(key: str) -> bool:
+        conv = res.metric(key, "converged_fraction")
+        return conv is not None and conv >= GAIT_MIN_CONVERGED
+
+    stance = "so-healthy" if usable("so-healthy") else None
+    ch4 = "so-healthy@ch4" if usable("so-healthy@ch4") else stance
+    notes: dict[str, tuple[str, float]] = {}
+    for key in {k for k in (stance, ch4) if k is not None}:
+        resumed = res.flag(key, "resumed") is True
+        # a resumed run times the reload of its checkpoints, not the frames: no wall time then
+        wall = float("nan") if resumed else (res.metric(key, "total_wall_s") or 0.0)
+        what = "chapter 4 protocol, 7 time points CTO-CHS, stress cubed" if key.endswith("@ch4") else "stance"
+        notes[key] = (f"lenhart2015 overground_17 {what}, deformable SO"
+                      f"{' (resumed from checkpoints)' if resumed else ''}; {res.source(key)}", wall)
+
+    def source(rid: str) -> str | None:
+        return ch4 if rid.startswith("ch4.") else stance
+
+    out: list[Reproduction] = []
+
+    def add(rid: str, ours: float | tuple[float, ...], holds: bool | None = None, extra: str = "") -> None:
+        key = source(rid)
+        if rid in recs and key is not None:
+            note, wall = notes[key]
+            out.append(_rep(recs[rid], ours, holds, note + extra, wall))
+
+    for metric, (rids, f) in GAIT_LOADS.items():
+        for rid in rids:
+            key = source(rid)
+            v = None if key is None else res.metric(key, metric)
+            if v is not None:
+                add(rid, v * f)
+    for metric, rids in GAIT_SPLITS.items():
+        for rid in rids:
+            key = source(rid)
+            v = None if key is None else res.metric(key, metric)
+            if v is not None:
+                add(rid, (v, 100.0 - v))
+    if ch4 is not None:
+        # run time per SO iteration (ours: one linearisation of the deformable frame, CPU) and the
+        # iterations of the dissertation's 13 time points (ours: the mean per frame x 13)
+        per_it, it_mean = res.metric(ch4, "cpu_s_per_iteration_median"), res.metric(ch4, "iterations_mean")
+        if per_it is not None:
+            add("ch4.runtime.per_iteration", per_it / 60.0, None, "; ours: CPU per linearisation of a frame (median)")
+        if it_mean is not None:
+            add("ch4.runtime.max_iterations", 13.0 * it_mean, None,
+                "; ours: mean linearisations per frame x 13 time points")
+        cto, chs = (res.metric(ch4, m) for m in GAIT_SPLITS)
+        if cto is not None and chs is not None:
+            add("ch4.finding.gait_ml_shift_medial", (cto, chs), chs > cto and chs > 50.0,
+                "; ours: medial share at CTO, at CHS (%); holds: it grows and ends above 50 %")
+    if stance is not None:
+        two = res.flag(stance, "tf_two_peaks")
+        p1, dip, p2 = (res.metric(stance, m) for m in ("tf_peak1_bw", "tf_dip_bw", "tf_peak2_bw"))
+        if two is not None and None not in (p1, dip, p2):
+            add("ch6.finding.gait_tf_two_peaks", (100.0 * p1, 100.0 * dip, 100.0 * p2), two,
+                "; ours: first peak, dip, second peak (%BW); holds: the dip is below "
+                f"{100 * TWO_PEAK_DIP:g} % of the smaller peak")
     return out
 
 
