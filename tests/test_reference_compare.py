@@ -351,3 +351,19 @@ def test_chapter4_records_prefer_the_chapter4_protocol_run(tmp_path):
     (res / "b.json").write_text(json.dumps({"name": "so-healthy", "kind": "validate", "metrics": ch4}))
     got = {r.record_id: r for r in reproduce(results_dir=res).computed}
     assert got["ch4.S1.gait.tf_contact.peak"].ours == pytest.approx(300.0)
+
+
+def test_so_speedup_from_the_chapter4_protocol_run(tmp_path):
+    """speedup_vs_abaqus_so takes the chapter 4 protocol's own deformable run (wall per time
+    point) over bench so; a resumed run (its wall is a reload) does not count."""
+    res = _results(tmp_path)
+    m = {"variant": "ch4", "converged_fraction": 1.0, "so_wall_s": 70.0, "frames": 7, "resumed": False}
+    (res / "ch4.json").write_text(json.dumps({"name": "so-healthy", "kind": "validate", "metrics": m}))
+    rs = reproduce(results_dir=res)
+    assert rs.speedups["speedup_vs_abaqus_so"] == pytest.approx(60 * 3600 / 13 / 10.0)
+    got = {r.record_id: r for r in rs.computed}
+    assert got["ch4.runtime.total"].ours == pytest.approx(10.0 * 13 / 3600)
+    m["resumed"] = True
+    (res / "ch4.json").write_text(json.dumps({"name": "so-healthy", "kind": "validate", "metrics": m}))
+    rs = reproduce(results_dir=res)
+    assert rs.speedups["speedup_vs_abaqus_so"] == pytest.approx(60 * 3600 / 13 / 0.040)  # bench so
