@@ -170,8 +170,9 @@ def _results(tmp_path, fluoro=None, ch3=None):
         (res / "fluoro.json").write_text(json.dumps({"name": "ik-fluoro", "kind": "validate",
                                                      "metrics": metrics}))
     if ch3 is not None:
+        conv = {"angles": 9, "converged_extension_deformable": 9, "converged_flexion_deformable": 9}
         (res / "ch3.json").write_text(json.dumps({"name": "chapter3", "kind": "validate",
-                                                  "metrics": ch3}))
+                                                  "metrics": {**conv, **ch3}}))
     (res / "bench_so.json").write_text(json.dumps({"name": "so", "kind": "bench",
                                                    "metrics": {"deformable_median_ms": 40.0,
                                                                "rigid_median_ms": 2.0}}))
@@ -312,7 +313,8 @@ def test_moment_arm_change_pct_runtime_records_and_reasons(tmp_path):
     and iterations per 13 time points, and the reasons of records no data here can reach."""
     res = tmp_path / "r"
     res.mkdir()
-    ch3 = {"quad_ma_rms_change_mm": 4.0, "ham_ma_rms_change_mm": 10.0,
+    ch3 = {"quad_ma_rms_change_mm": 4.0, "ham_ma_rms_change_mm": 10.0, "angles": 9,
+           "converged_extension_deformable": 8, "converged_flexion_deformable": 7,
            **{f"ma_passive_peak_mm_{m}": 40.0 for m in ("RF", "VM", "VL", "VI")},
            **{f"ma_passive_peak_mm_{m}": 50.0 for m in ("SM", "ST", "BFL", "BFS")}}
     (res / "ch3.json").write_text(json.dumps({"name": "chapter3", "kind": "validate", "metrics": ch3}))
@@ -330,6 +332,12 @@ def test_moment_arm_change_pct_runtime_records_and_reasons(tmp_path):
     assert "gait only" in why["ch5.table5_1.6DOF.FE.PIV"]
     assert "four activities" in why["ch5.table5_1.6DOF.FE.MEAN"]
     assert "not in the shared data" in why["ch6.table6_1.subject1.femur.SI"]
+    ch3["converged_extension_deformable"] = 6  # under 75 % of the angles: no chapter 3 result
+    (res / "ch3.json").write_text(json.dumps({"name": "chapter3", "kind": "validate", "metrics": ch3}))
+    rs = reproduce(results_dir=res)
+    assert not any(r.record_id.startswith("ch3.isometric") for r in rs.computed)
+    why = {m.record_id: m.reason for m in rs.missing}
+    assert "did not converge" in why["ch3.isometric.quadriceps.mean_rms_moment_arm_change_pct"]
 
 
 def test_chapter4_records_prefer_the_chapter4_protocol_run(tmp_path):

@@ -415,10 +415,19 @@ CH3_MUSCLES: dict[str, str] = {
 }
 
 
+CH3_MIN_CONVERGED = 0.75  # share of the angles whose deformable max-isometric state converged
+
+
 def ch3_isometric(recs: dict[str, Record], res: ResultsFolder) -> list[Reproduction]:
     """Chapter 3 deformable vs prescribed knee from ``validate chapter3`` (lenhart2015 as the
-    healthy knee, held against both of the dissertation's models S1 and S2)."""
+    healthy knee, held against both of the dissertation's models S1 and S2); only when its
+    deformable max-isometric states converged at CH3_MIN_CONVERGED of the angles in both
+    tasks (an unconverged state's torque is no result)."""
     if "chapter3" not in res.docs:
+        return []
+    n_ang = res.metric("chapter3", "angles")
+    conv = [res.metric("chapter3", f"converged_{t}_deformable") for t in ("extension", "flexion")]
+    if not n_ang or None in conv or min(conv) < CH3_MIN_CONVERGED * n_ang:
         return []
     m = {k: res.metric("chapter3", k) for k in (
         "quad_ma_rms_change_mm", "ham_ma_rms_change_mm", "flex_torque_increase_pct",
@@ -656,6 +665,9 @@ def _reason(r: Record) -> str:
                                                "change of the maximum moment arm"),
         (rid == "ch3.finding.model_within_one_sd", "needs the cohort's SD curves (the text gives "
                                                    "no numbers for them)"),
+        (rid.startswith("ch3.") and ("moment_arm" in rid or "deformable" in rid or "tibial_ap" in rid),
+         "validate chapter3's deformable max-isometric states did not converge at "
+         f"{CH3_MIN_CONVERGED:.0%} of the angles (or no such result)"),
         (rid.startswith("ch5.") and rid.rsplit(".", 1)[-1] in ("EXT", "PIV", "STEPD"), FLUORO_ONLY_GAIT),
         (rid.startswith(("ch5.max_mean_error", "ch5.abstract", "ch5.mean_error")) or
          (rid.startswith("ch5.") and rid.endswith(".MEAN")),
