@@ -160,6 +160,7 @@ def chapter3_experiment(
     them (torques and AP translation only)."""
     from readysim_mj.knee.equilibrium import Loads
     from readysim_mj.muscles.dynamometer import (
+        ISOMETRIC_CONTACT,
         PROTOCOL_ANGLES_DEG,
         isometric_torques,
         muscle_groups,
@@ -216,7 +217,7 @@ def chapter3_experiment(
         inits = [dict(zip(sec_names, passive.secondary[k], strict=True)) for k in range(n)]
         r = effective_moment_arms(pkg, ang, names, base_loads=base, dF=dF, levels=levels,
                                   coordinate=f"knee_flex_{side}", pose=pose_of(passive.secondary),
-                                  hold=hold, init=inits)
+                                  hold=hold, init=inits, contact=ISOMETRIC_CONTACT)
         ma_p[:] = r.moment_arm
         cpu["moment_arms_passive"] = time.process_time() - c0
         for d, group in (("extension", ext), ("flexion", flx)):
@@ -232,7 +233,7 @@ def chapter3_experiment(
                 inits.append(dict(zip(res.secondary_names, res.secondary[k], strict=True)))
             r = effective_moment_arms(pkg, ang, group, base_loads=base, dF=dF, levels=levels,
                                       coordinate=f"knee_flex_{side}", pose=pose_of(res.secondary),
-                                      hold=hold, init=inits)
+                                      hold=hold, init=inits, contact=ISOMETRIC_CONTACT)
             for j, nm in enumerate(group):
                 ma_a[:, names.index(nm)] = r.moment_arm[:, j]
             residual_torque[d] = r.base_torque

@@ -502,6 +502,10 @@ def passive_path(pkg, *, hip_flexion_deg: float = DEFAULT_HIP_FLEXION_DEG, side:
 # ----------------------------------------------------------------------------- protocol
 
 
+# the contact model of the deformable max-isometric states (and chapter 3's moment arms)
+ISOMETRIC_CONTACT = "mujoco"
+
+
 def isometric_torques(
     pkg,
     knee_flexion_deg: Sequence[float] | np.ndarray | float,
@@ -515,6 +519,7 @@ def isometric_torques(
     fix_rotation: bool = True,
     max_fixed_point: int = 25,
     force_tol: float = 0.5,
+    contact: str = ISOMETRIC_CONTACT,
 ) -> IsometricResult:
     """Maximum isometric knee torque of the chapter 3 protocol (see the module docstring).
 
@@ -524,7 +529,11 @@ def isometric_torques(
     "deformable"; ``fix_rotation`` (deformable): internal-external rotation held at its
     passive value (3.3.6). Fixed point: until the tendon forces change by <= max(``force_tol``
     [N], FORCE_RTOL x the largest force) between iterations (at most ``max_fixed_point``
-    solves; the update is relaxed by half after a change grows)."""
+    solves; the update is relaxed by half after a change grows). ``contact``: the deformable
+    state's contact model (``solve_secondary``): MuJoCo's calibrated soft contact by default,
+    ISOMETRIC_CONTACT; the elastic foundation ("auto" on mesh pairs) does not converge under
+    the protocol's loads (lenhart2015, 60 deg extension: -8404 N m unconverged, against
+    110 N m converged with "mujoco")."""
     if direction not in ("extension", "flexion"):
         raise ModelError(f"direction must be 'extension' or 'flexion', found {direction!r}")
     if knee not in ("prescribed", "deformable"):
@@ -581,7 +590,7 @@ def isometric_torques(
             torque[k] = sign * tau_gen[k]
             conv[k] = bool(path.converged[np.argmin(np.abs(path.angles_deg - ang[k]))])
             continue
-        res = _deformable_point(st, q, names, tids, hp, a, max_fixed_point, force_tol)
+        res = _deformable_point(st, q, names, tids, hp, a, max_fixed_point, force_tol, contact)
         F_all[k], r_all[k], sec[k] = res["F"], res["r"], res["q"][st.sec_idx]
         conv[k], iters[k] = res["converged"], res["iterations"]
         L_all[k] = _lengths_and_jac(st, res["q"], tids)[0]
@@ -603,7 +612,7 @@ def isometric_torques(
 
 
 def _deformable_point(st: _Setup, q0: np.ndarray, names, tids, hp, a, max_it: int,
-                      force_tol: float) -> dict[str, Any]:
+                      force_tol: float, contact: str = ISOMETRIC_CONTACT) -> dict[str, Any]:
     from readysim_mj.knee.equilibrium import BodyLoad, Loads, solve_secondary
 
     view_sec = [c["name"] for c in st.view.meta["coordinates"] if c["role"] == "secondary"]
@@ -639,7 +648,7 @@ def _deformable_point(st: _Setup, q0: np.ndarray, names, tids, hp, a, max_it: in
                                          point=tuple(strap["point_local"])),),
                       muscle_forces=dict(zip(names, F, strict=True)), gravity=False)
         try:
-            e = solve_secondary(st.view, q, loads, init=q[vidx])
+            e = solve_secondary(st.view, q, loads, init=q[vidx], contact=contact)
         except ReadySimError:
             e = None
             break

@@ -302,6 +302,7 @@ def effective_moment_arms(
     levels: int = 3,
     tol_force: float = TOL_FORCE,
     tol_torque: float = TOL_TORQUE,
+    contact: str = "auto",
 ) -> EffectiveMomentArms:
     """Effective moment arms -d tau/dF of ``muscles`` about ``coordinate`` at each angle of
     ``flexion_deg`` [deg], the secondary coordinates free (except ``hold``, kept at the pose's
@@ -314,6 +315,7 @@ def effective_moment_arms(
     and the base), "forward" (+dF only) or "central" (+-dF).
     pose: the other coordinates (a dict or one per angle). init: warm start of the first base
     solve (an Equilibrium) or one per angle; without it, each angle starts from the last.
+    contact: the solves' contact model (``solve_secondary``).
     """
     from readysim_mj.knee.equilibrium import Equilibrium, secondary_names, solve_secondary
 
@@ -351,7 +353,8 @@ def effective_moment_arms(
         """Full coordinates at equilibrium (the pose itself when nothing is free)."""
         if not sec:
             return cmap.as_vector(p), None, True
-        e = solve_secondary(view, p, ld, init=guess, tol_force=tol_force, tol_torque=tol_torque)
+        e = solve_secondary(view, p, ld, init=guess, tol_force=tol_force, tol_torque=tol_torque,
+                            contact=contact)
         return e.coordinates, e, e.converged
 
     for i, a in enumerate(ang):
