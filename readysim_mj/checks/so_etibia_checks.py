@@ -10,11 +10,13 @@ heel strike to right heel strike from the plates, 20 N threshold), time-normalis
   about the femoral condyles' contact points (:mod:`readysim_mj.so.reaction`);
 - ``deformable``: the SO's own contact force with the secondary coordinates in equilibrium
   (``SOSettings(mode="deformable")``, activations >= ``DEFORMABLE_MIN_ACTIVATION``: the dome
-  patella), over the whole cycle at every ``deformable_step``-th marker frame (option; default
-  ``DEFORMABLE_STEP``: 20 Hz of the 120 Hz markers, the dissertation's 5-20 Hz), or on
-  ``deformable_frames`` frames a trial spread evenly (option; quick: 3), interpolated to the 101
-  points; options ``executor``, ``workers``, ``chunk`` as for the SO; it is the mode judged when
-  at least ``MIN_CONVERGED`` of its frames converged, else it is reported and the rigid mode
+  patella), on ``deformable_frames`` frames a trial spread evenly over the cycle (option; 6,
+  quick 3) or, with the option ``deformable_step=K``, over the whole cycle at every K-th marker
+  frame (``DEFORMABLE_STEP`` = 6: 20 Hz of the 120 Hz markers, the dissertation's 5-20 Hz;
+  measured: og3's cycle in about 15 min on a 2-worker pool, og4's frames ran on their CPU
+  budgets for over 55 min, so it is not the default yet), interpolated to the 101 points;
+  options ``executor``, ``workers``, ``chunk`` as for the SO; it is the mode judged when at
+  least ``MIN_CONVERGED`` of its frames converged, else it is reported and the rigid mode
   judged.
 
 The one calibrated parameter, a strength factor on the knee-crossing muscles, is chosen on og3
@@ -173,7 +175,7 @@ def validate_so_etibia(ctx: CheckContext) -> CheckResult:
     if deformable_available():
         t0 = time.perf_counter()
         o = ctx.options
-        nfr = int(o["deformable_frames"]) if "deformable_frames" in o else (3 if ctx.quick else None)
+        nfr = None if "deformable_step" in o else int(o.get("deformable_frames", 3 if ctx.quick else 6))
         dstep = int(o.get("deformable_step", DEFORMABLE_STEP))
         dset = SOSettings(cost="stress", exponent=2.0, min_activation=DEFORMABLE_MIN_ACTIVATION,
                           executor=str(o.get("executor", "serial")),
