@@ -647,8 +647,8 @@ def _reason(r: Record) -> str:
     """Why a record has no number of ours (the first rule that matches)."""
     rid = r.id
     rules: tuple[tuple[bool, str], ...] = (
-        ("chair" in rid or r.condition.get("activity") == "chair rise", "no chair-rise trial in the shared data (gait only: lenhart2015 "
-                         "overground_17, DM og3-og6)"),
+        ("chair" in rid or r.condition.get("activity") == "chair rise",
+         "no chair-rise trial in the shared data (gait only: lenhart2015 overground_17, DM og3-og6)"),
         (".emg." in rid, "the subjects' EMG timing (a measurement of theirs; our gait trial has no EMG)"),
         ("protocol" in rid, "protocol parameter (input of the dissertation's study, no output of ours)"),
         (rid.startswith("ch3.table3_1.S2"), "model S2's own tendon slack length: the default model "
