@@ -87,7 +87,7 @@ GRAVITY = 9.80665
 STRENGTH_FACTORS = (0.75, 1.0, 1.5, 2.0)
 # the deformable SO's activation floor on this knee (SOSettings.min_activation): its dome
 # patella flips with the quadriceps off (pf_flex 1.05 rad at 3 deg knee flexion, 0.14-0.18 rad
-# with 0.5-5 % of their F0); on 4 frames of og3 1 % made 4 of 4 converge (0 %: 1 of 4, the
+# converged with 0.5, 2 or 5 % of their F0); on 4 frames of og3 1 % made 4 of 4 converge (0 %: 1 of 4, the
 # others out of their CPU budget) at the same TF force within 7 % (383/914/177/377 N; activation
 # cost, a 40 s CPU budget per stage)
 DEFORMABLE_MIN_ACTIVATION = 0.01

@@ -174,7 +174,7 @@ class SOSettings:
     The implant knee (DM) needs a little: its dome patella has no flexion stiffness of its own,
     so a frame with the quadriceps off leaves the patella free to flip (measured at 3 deg knee
     flexion with gravity: pf_flex settles at 1.05 rad with the quadriceps off, at 0.14-0.18 rad
-    with 0.5-5 % of their F0; see ``readysim_mj.so.etibia.DEFORMABLE_MIN_ACTIVATION``)."""
+    with 0.5, 2 or 5 % of their F0; see ``readysim_mj.so.etibia.DEFORMABLE_MIN_ACTIVATION``)."""
 
     cost: str = "activation"
     exponent: float = 2.0
