@@ -354,6 +354,8 @@ def _stance_inputs(pkg: Any, trc: Path, xml: Path, side_body: str, n_frames: int
     ``side_body`` (vertical ground force > 20 N), every ``step``-th frame (or ``n_frames``
     spread over the stance) -> loads -> inverse dynamics. ``single_support``: ``n_frames``
     evenly from contralateral toe-off to heel strike instead (chapter 4's time points)."""
+    from dataclasses import replace
+
     from readysim_mj.ik.solve import run_ik
     from readysim_mj.io.table import Table
     from readysim_mj.io.trc import read_trc
@@ -379,8 +381,6 @@ def _stance_inputs(pkg: Any, trc: Path, xml: Path, side_body: str, n_frames: int
     tab = Table(columns=["time", *ik.coordinates], data=np.column_stack([ik.time, ik.q]),
                 header={"name": "IK"}, in_degrees=False)
     if single_support:
-        from dataclasses import replace
-
         if events["cto"] is None or events["chs"] is None or n_frames is None:
             raise DataMissingError(f"no single support (contralateral toe-off and heel strike) "
                                    f"within the stance of {side_body} in {xml}")
@@ -394,8 +394,6 @@ def _stance_inputs(pkg: Any, trc: Path, xml: Path, side_body: str, n_frames: int
             step = max(1, nst // max(n_frames, 1))
         kin = prepare_kinematics(tab, pkg.meta, cutoff_hz=CUTOFF_HZ, time_range=(t0, t1), step=step)
         if n_frames is not None and kin.n > n_frames:
-            from dataclasses import replace
-
             kin = replace(kin, time=kin.time[:n_frames], q=kin.q[:n_frames],
                           qdot=kin.qdot[:n_frames], qddot=kin.qddot[:n_frames])
     loads = read_loads(xml, kin.time, bodies, threshold_n=STANCE_THRESHOLD_N)

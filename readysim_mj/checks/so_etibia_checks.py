@@ -13,8 +13,9 @@ heel strike to right heel strike from the plates, 20 N threshold), time-normalis
   patella), on ``deformable_frames`` frames a trial spread evenly over the cycle (option; 6,
   quick 3) or, with the option ``deformable_step=K``, over the whole cycle at every K-th marker
   frame (``DEFORMABLE_STEP`` = 6: 20 Hz of the 120 Hz markers, the dissertation's 5-20 Hz;
-  measured on a 2-worker pool: og3's cycle in under 25 min, og4's still running after 38 min
-  with frames on their CPU budgets, so it is not the default yet), interpolated to the 101 points;
+  seen on a 2-worker pool, from snapshots of the running check: og3's cycle done in under
+  25 min, og4's still running after 38 min with frames on their CPU budgets, so it is not the
+  default yet), interpolated to the 101 points;
   options ``executor``, ``workers``, ``chunk`` as for the SO; it is the mode judged when at
   least ``MIN_CONVERGED`` of its frames converged, else it is reported and the rigid mode
   judged.

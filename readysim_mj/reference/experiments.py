@@ -557,6 +557,18 @@ GAIT_SPLITS: dict[str, tuple[str, ...]] = {
 GAIT_MIN_CONVERGED = 0.98  # the so-healthy check's own bar: below it the peaks are no result
 
 
+def ch4_seconds_per_point(res: ResultsFolder) -> float | None:
+    """Wall seconds per time point of the chapter 4 protocol's own deformable run
+    (``so-healthy@ch4``); None without one, when it did not converge on GAIT_MIN_CONVERGED of
+    its frames, or when it was resumed (its wall time is a reload)."""
+    key = "so-healthy@ch4"
+    wall, n_fr, conv = (res.metric(key, m) for m in ("so_wall_s", "frames", "converged_fraction"))
+    if wall is None or not n_fr or conv is None or conv < GAIT_MIN_CONVERGED or wall <= 0 \
+            or res.flag(key, "resumed") is True:
+        return None
+    return wall / n_fr
+
+
 def ch4_gait_loads(recs: dict[str, Record], res: ResultsFolder) -> list[Reproduction]:
     """Gait stance muscle and knee loads from ``validate so-healthy`` (lenhart2015
     overground_17, deformable SO) against the dissertation's models S1/S2 (ch4) and subjects
@@ -614,10 +626,10 @@ def ch4_gait_loads(recs: dict[str, Record], res: ResultsFolder) -> list[Reproduc
         if it_mean is not None:
             add("ch4.runtime.max_iterations", 13.0 * it_mean, None,
                 "; ours: mean linearisations per frame x 13 time points")
-        so_wall, n_fr = res.metric(ch4, "so_wall_s"), res.metric(ch4, "frames")
-        if so_wall is not None and n_fr and res.flag(ch4, "resumed") is not True:
-            add("ch4.runtime.total", so_wall / n_fr * 13.0 / 3600.0, None,
-                f"; ours: the SO's wall time per time point ({so_wall / n_fr:.1f} s) x 13")
+        per_pt = ch4_seconds_per_point(res) if ch4.endswith("@ch4") else None
+        if per_pt is not None:
+            add("ch4.runtime.total", per_pt * 13.0 / 3600.0, None,
+                f"; ours: the SO's wall time per time point ({per_pt:.1f} s) x 13")
         cto, chs = (res.metric(ch4, m) for m in GAIT_SPLITS)
         if cto is not None and chs is not None:
             add("ch4.finding.gait_ml_shift_medial", (cto, chs), chs > cto and chs > 50.0,
@@ -714,13 +726,10 @@ def reproduce(records: Sequence[Record] | None = None, run_dir: str | Path | Non
     speed: dict[str, float] = {}
     speed_src: dict[str, str] = {}
     if res is not None:
-        ch4 = res.docs.get("so-healthy@ch4", {}).get("metrics", {})
-        wall, n_fr, rec = ch4.get("so_wall_s"), ch4.get("frames"), recs.get(SO_RUNTIME[0])
-        if (isinstance(wall, float) and isinstance(n_fr, int) and n_fr > 0 and wall > 0
-                and ch4.get("resumed") is not True and ch4.get("converged_fraction", 0) >= GAIT_MIN_CONVERGED
-                and rec is not None and rec.value is not None):
+        per_pt, rec = ch4_seconds_per_point(res), recs.get(SO_RUNTIME[0])
+        if per_pt is not None and rec is not None and rec.value is not None:
             # the dissertation's own protocol (deformable SO, gait time points): per time point
-            speed["speedup_vs_abaqus_so"] = float(sum(rec.values) * 3600.0 / SO_RUNTIME[1] / (wall / n_fr))
+            speed["speedup_vs_abaqus_so"] = float(sum(rec.values) * 3600.0 / SO_RUNTIME[1] / per_pt)
             speed_src["speedup_vs_abaqus_so"] = "so-healthy@ch4 so_wall_s / frames (deformable SO)"
         for key, (rid, npts), check, metric, to_s in (
                 ("speedup_vs_abaqus_so", SO_RUNTIME, "bench:so", "deformable_median_ms", 1e-3),

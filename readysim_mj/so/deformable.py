@@ -1461,13 +1461,9 @@ def deformable_init(package_path: str, reserves: Sequence[Any] | None, settings:
 def _muscle_overrides(pkg: Any) -> dict[str, dict[str, Any]]:
     """The muscle metadata of the in-memory ``pkg`` that differs from its package on disk
     (numbers only), so the workers, which load the package from disk, use the edited values."""
-    import json
+    from readysim_mj.mjcf.package import read_meta
 
-    try:
-        disk = json.loads((Path(pkg.path) / "readysim.json").read_text()).get("muscles", [])
-    except (OSError, ValueError) as e:
-        raise ReadySimError(f"cannot read the package's metadata ({e})", Path(pkg.path) / "readysim.json") from e
-    on_disk = {m.get("name"): m for m in disk}
+    on_disk = {m.get("name"): m for m in read_meta(pkg.path).get("muscles", [])}
     out: dict[str, dict[str, Any]] = {}
     for mu in pkg.meta.get("muscles", []):
         ref = on_disk.get(mu.get("name"), {})
