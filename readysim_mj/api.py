@@ -205,8 +205,13 @@ def so(model: Any, kinematics: Any, external_loads: Any = None, *, mode: str = "
     res = static_optimization(pkg, kin, idr, reserves=reserves,
                               settings=SOSettings(cost=cost, exponent=exponent, mode=mode))
     q = res.solved_q(pkg.coordinate_map().coordinates, _full_q(pkg, kin))  # knee loads at the solved pose
-    kn = _knee_loads(pkg, kin.time, pkg.coordinate_map().qpos(q), show_progress=False) \
-        if knee_loads else None
+    if knee_loads:
+        from readysim_mj.pipeline.run import rigid_reaction
+
+        rx = rigid_reaction(pkg, res, kin, loads) if mode == "rigid" else None
+        kn = _knee_loads(pkg, kin.time, pkg.coordinate_map().qpos(q), show_progress=False, reaction=rx)
+    else:
+        kn = None
     return StaticOptimization(result=res, kinematics=kin, loads=loads, inverse_dynamics=idr, knee=kn, mode=mode)
 
 

@@ -389,3 +389,30 @@ def test_primitive_pair_errors_are_clear():
         ef_contacts(pkg.model, {**pkg.meta["contact"], "ef_modulus_scale": -1}, primitives=True)
     # without primitives=True (the solver's "auto"), primitive pairs keep MuJoCo's contact
     assert ef_contacts(pkg.model, pkg.meta["contact"]) is None
+
+
+def test_pipeline_knee_loads_use_the_solvers_contact_law(cap):
+    """The run's knee loads at a pose are the elastic foundation's, the law that settled the
+    pose, not MuJoCo's convex-hull collision: the same force and centre of pressure as the
+    solver's equilibrium reports."""
+    from readysim_mj.pipeline.run import knee_loads
+
+    e = solve_secondary(cap, None, init={"x": 0.0005, "z": 0.0}, contact="ef")
+    assert e.converged, e.reason
+    qpos = cap.coordinate_map().qpos(e.coordinates)
+    kn = knee_loads(cap, np.zeros(2), np.vstack([qpos, qpos]), show_progress=False)
+    assert kn.contact_names == ("c",) and kn.contact_law == "elastic foundation"
+    c = e.contacts["c"]
+    np.testing.assert_allclose(kn.contact_force[1, 0], c.total, atol=1e-6 * max(1.0, c.magnitude))
+    d = mujoco.MjData(cap.model)
+    d.qpos[:] = qpos
+    mujoco.mj_kinematics(cap.model, d)
+    bid = mujoco.mj_name2id(cap.model, mujoco.mjtObj.mjOBJ_BODY, "plate")
+    cop_world = d.xpos[bid] + d.xmat[bid].reshape(3, 3) @ c.cop
+    np.testing.assert_allclose(kn.contact_cop[0, 0], cop_world, atol=1e-9)
+    assert kn.contact_count[0, 0] > 0
+    # apart from contact (z raised 5 mm): no force, no centre of pressure
+    q2 = qpos.copy()
+    q2[cap.coordinate_map().links[1].qpos_adr] += 0.005
+    far = knee_loads(cap, np.zeros(1), q2[None], show_progress=False)
+    assert np.all(far.contact_force == 0) and np.all(np.isnan(far.contact_cop))

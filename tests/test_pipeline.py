@@ -427,6 +427,9 @@ def test_lenhart_quick_run(shared_data, tmp_path):
     assert np.mean(tr.so.converged) > 0.9
     assert res.report is not None and res.report.is_file()
     assert all(0.9 < r["factor"] < 1.1 for r in res.scale_table)
+    # the 6-DOF knee's rigid SO has its TF joint reaction; the pairs use the elastic foundation
+    assert tr.knee.tf_reaction_n is not None and tr.knee.contact_law == "elastic foundation"
+    assert 0.5 < np.max(tr.knee.tf_reaction_n[:, 0]) / tr.knee.body_weight_n < 8.0
 
 
 @pytest.mark.shared_data
@@ -487,3 +490,46 @@ def test_measured_contact_on_the_gait_cycle_time_axis(tmp_path):
         _measured_contact(TrialConfig(name="walk", markers=tc.markers, loads=tc.loads,
                                       measured_contact=tc.measured_contact, measured_trial="run"),
                           knee, np.linspace(0.0, 1.99, 100))
+
+
+def test_knee_loads_carry_the_rigid_reaction(run, tmp_path):
+    """The rigid SO's TF joint reaction rides along the knee loads as their own entry: in the
+    CSV, as the summary's peak TF force (never the peak pair contact), keyed for the measured
+    force; a reaction of other frames is refused. The built-in knee has no 6-DOF tibia, which
+    the run's notes say."""
+    from types import SimpleNamespace
+
+    from readysim_mj.errors import ModelError
+    from readysim_mj.io.table import read_csv_table
+    from readysim_mj.pipeline.run import (
+        REACTION_NAME,
+        _full_q,
+        _write_knee_csv,
+        knee_loads,
+        trial_summary,
+    )
+
+    tr = run.trials[0]
+    assert tr.knee.tf_reaction_n is None
+    assert any(nt.startswith("no tibiofemoral joint reaction") and "6-DOF" in nt for nt in tr.notes)
+    pkg, kin = run.package, tr.kinematics
+    n = kin.n
+    total = np.linspace(100.0, 700.0, n)
+    rx = SimpleNamespace(total=total, medial=0.6 * total, lateral=0.4 * total,
+                         force=np.column_stack([np.zeros(n), -total, np.zeros(n)]), point=np.ones((n, 3)))
+    qpos = pkg.coordinate_map().qpos(_full_q(pkg, kin))
+    kn = knee_loads(pkg, kin.time, qpos, show_progress=False, reaction=rx)
+    assert kn.contact_names[:-1] == tr.knee.contact_names and kn.contact_names[-1] == REACTION_NAME
+    np.testing.assert_allclose(kn.contact_force[:, -1], rx.force)
+    np.testing.assert_allclose(kn.contact_cop[:, -1], 1.0)
+    f, src = kn.tf_force()
+    assert src == REACTION_NAME and np.allclose(f, total)
+    _write_knee_csv(kn, tmp_path / "k.csv")
+    tab = read_csv_table(tmp_path / "k.csv")
+    np.testing.assert_allclose(tab.column(f"{REACTION_NAME}_medial_BW"), 0.6 * total / kn.body_weight_n)
+    row = trial_summary(SimpleNamespace(**{**tr.__dict__, "knee": kn}))
+    assert row["peak_tf_BW"] == pytest.approx(700.0 / kn.body_weight_n) and row["tf_source"] == REACTION_NAME
+    assert row["peak_contact_BW"] == pytest.approx(trial_summary(tr)["peak_contact_BW"])
+    with pytest.raises(ModelError, match="knee reaction of 3 frames"):
+        knee_loads(pkg, kin.time, qpos, show_progress=False,
+                   reaction=SimpleNamespace(**{**rx.__dict__, "force": np.zeros((3, 3))}))

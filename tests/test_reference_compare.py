@@ -67,6 +67,22 @@ def test_run_folder_experiments_and_speedups(tmp_path):
     assert {r.record_id: r for r in rs_bad.reproduced}["ch6.finding.ik_rmse_success"].holds is False
 
 
+def test_run_folder_tf_peak_prefers_the_joint_reaction(tmp_path):
+    """A run with the rigid SO's TF joint reaction: the TF records and the two-peak shape read
+    it (peak_tf_BW, tf_reaction_total_BW), not the IK pose's pair contact."""
+    run, t, y = _run(tmp_path)
+    summ = json.loads((run / "summary.json").read_text())
+    summ["trials"][0]["peak_tf_BW"] = 2.5
+    (run / "summary.json").write_text(json.dumps(summ))
+    one = np.exp(-((t - 0.5) / 0.1) ** 2)  # a single peak: the two-peak finding must fail
+    rows = ["time,knee_contact_magnitude_BW,tf_reaction_total_BW"] + [
+        f"{a},{b},{c}" for a, b, c in zip(t, y, 2.5 * one, strict=True)]
+    (run / "trials" / "T" / "knee_loads.csv").write_text("\n".join(rows) + "\n")
+    got = {r.record_id: r for r in reproduce(run_dir=run).reproduced}
+    assert got["ch4.S1.gait.tf_contact.peak"].ours == pytest.approx(250.0)
+    assert got["ch6.finding.gait_tf_two_peaks"].holds is False
+
+
 def test_compare_dissertation_writes_outputs(tmp_path):
     run, _, _ = _run(tmp_path)
     s = compare_dissertation(tmp_path / "out", run_dir=run)

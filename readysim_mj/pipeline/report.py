@@ -131,14 +131,24 @@ def _contact_forces(plt: Any, tr: Any, stance: Any, path: Path) -> None:
     kn = tr.knee
     fig, axes = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
     bw = kn.body_weight_n
-    for j, n in enumerate(kn.contact_names):
-        axes[0].plot(kn.time, kn.contact_magnitude[:, j] / bw, label=n)
-    if kn.contact_names and len(kn.contact_names) > 1:
-        axes[0].plot(kn.time, np.sum(kn.contact_magnitude, axis=1) / bw, "k--", lw=1, label="sum of pairs")
+    from readysim_mj.pipeline.run import REACTION_NAME
+
+    pairs = [j for j, n in enumerate(kn.contact_names) if n != REACTION_NAME]
+    for j in pairs:
+        axes[0].plot(kn.time, kn.contact_magnitude[:, j] / bw, label=kn.contact_names[j])
+    if len(pairs) > 1:
+        axes[0].plot(kn.time, np.sum(kn.contact_magnitude[:, pairs], axis=1) / bw, "k--", lw=1,
+                     label="sum of pairs")
+    if kn.tf_reaction_n is not None:
+        for c, part, style in ((0, "total", "-"), (1, "medial", ":"), (2, "lateral", "-.")):
+            axes[0].plot(kn.time, kn.tf_reaction_n[:, c] / bw, "r" + style, lw=1.2,
+                         label=f"TF joint reaction, {part}")
     if not kn.contact_names:
         _empty(axes[0], "no articular contact in this model")
-    _axes_time(axes[0], stance, "contact force (BW)", f"articular contact |F| at the {_pose(tr)} "
-               f"(BW = {bw:.0f} N)")
+    what = f"articular contact |F| ({kn.contact_law}) at the {_pose(tr)}" if pairs else "knee loads"
+    if kn.tf_reaction_n is not None:
+        what += "; the rigid SO's TF joint reaction"
+    _axes_time(axes[0], stance, "contact force (BW)", f"{what} (BW = {bw:.0f} N)")
     loads = tr.loads
     for k in range(loads.k if loads is not None else 0):
         axes[1].plot(loads.time, loads.force[:, k, 1] / bw, label=f"{loads.names[k]} ({loads.bodies[k]})")
@@ -249,7 +259,7 @@ def write_report(result: Any, out_dir: str | Path) -> tuple[Path, tuple[Path, ..
     lines += ["", "## Summary", ""]
     head = ["trial", "frames", "time (s)", "IK RMS (mm)", "IK max (mm)", "IK converged", "SO converged",
             "peak muscle", "peak muscle (N)", "peak reserve (N m or N)", "peak contact (BW)",
-            "peak ligament (N)"]
+            "peak TF (BW)", "TF from", "peak ligament (N)"]
     lines.append("| " + " | ".join(head) + " |")
     lines.append("|" + "---|" * len(head))
     for r in result.summary:
@@ -257,6 +267,7 @@ def write_report(result: Any, out_dir: str | Path) -> tuple[Path, tuple[Path, ..
             r["trial"], str(r["frames"]), r["time_s"], _fmt(r["ik_rms_mm"], "{:.2f}"), _fmt(r["ik_max_mm"], "{:.1f}"),
             r["ik_converged"], r["so_converged"], r["peak_muscle"], _fmt(r["peak_muscle_N"], "{:.0f}"),
             _fmt(r["peak_reserve_Nm"], "{:.1f}"), _fmt(r["peak_contact_BW"], "{:.2f}"),
+            _fmt(r.get("peak_tf_BW", float("nan")), "{:.2f}"), str(r.get("tf_source", "-")),
             _fmt(r["peak_ligament_N"], "{:.0f}")]) + " |")
     lines += ["", "## Stages", ""]
     lines.append("| stage | seconds |")

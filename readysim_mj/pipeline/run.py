@@ -17,9 +17,12 @@ Run folder::
                             so.npz, knee_loads.csv, knee_loads.npz, NAME.rrd
     report.md, figures/*.png, summary.json
 
-Knee loads (rigid mode): ligament tensions (MuJoCo's tendon springs, the Blankevoort law)
-and articular contact forces (MuJoCo's soft contact, from ``mj_inverse`` at zero velocity
-and acceleration: the force as a function of overlap) at each frame's kinematic pose.
+Knee loads: ligament tensions (MuJoCo's tendon springs, the Blankevoort law) and articular
+contact forces (the knee solver's contact law: the elastic foundation of the contact meshes,
+else MuJoCo's soft contact) at each frame's pose: the IK pose in rigid mode, the solved
+secondary pose in deformable mode. Rigid mode adds the tibiofemoral joint reaction of the SO
+(``tf_reaction``, :mod:`readysim_mj.so.reaction`), the TF force a rigid knee has: the IK
+pose's overlap is not a load.
 """
 
 from __future__ import annotations
@@ -46,6 +49,7 @@ __all__ = [
     "format_summary",
     "knee_loads",
     "model_mass",
+    "rigid_reaction",
     "progress",
     "run_pipeline",
     "so_frame",
@@ -54,6 +58,8 @@ __all__ = [
     "zero_markers",
 ]
 
+# the contact entry of the rigid SO's tibiofemoral joint reaction (readysim_mj.so.reaction)
+REACTION_NAME = "tf_reaction"
 STATE_FILE = "state.json"
 STATE_FORMAT = "readysim-mj-pipeline"
 GRAVITY = 9.80665
@@ -68,7 +74,12 @@ class KneeLoads:
 
     ligament_names, ligament_force (n, L) N; contact_names; contact_force (n, P, 3) N, the
     force on the pair's second (casting/tibial/patellar) side, world frame; contact_cop
-    (n, P, 3) m (NaN without contact); contact_count (n, P) MuJoCo contacts; body_weight_n."""
+    (n, P, 3) m (NaN without contact); contact_count (n, P) contacts (MuJoCo's, or the
+    elastic foundation's triangles in contact); body_weight_n; contact_law: "elastic
+    foundation" or "mujoco" ('' without pairs); tf_reaction_n (n, 3) N: total, medial,
+    lateral compressive force of the rigid SO's tibiofemoral joint reaction (its vector is the
+    entry ``REACTION_NAME`` of the contacts), None without one; tf_pairs: the tibiofemoral
+    pairs among the contacts."""
 
     time: np.ndarray
     ligament_names: tuple[str, ...]
@@ -78,11 +89,26 @@ class KneeLoads:
     contact_cop: np.ndarray
     contact_count: np.ndarray
     body_weight_n: float
+    contact_law: str = ""
+    tf_reaction_n: np.ndarray | None = None
+    tf_pairs: tuple[str, ...] = ()
 
     @property
     def contact_magnitude(self) -> np.ndarray:
         """(n, P) |F| in N."""
         return np.linalg.norm(self.contact_force, axis=2)
+
+    def tf_force(self) -> tuple[np.ndarray, str] | None:
+        """(n,) tibiofemoral force in N and where it comes from: the joint reaction's
+        compressive total when there is one, else the tibiofemoral pairs' (|sum of their
+        vectors|); None when neither is there."""
+        if self.tf_reaction_n is not None:
+            return np.asarray(self.tf_reaction_n, float)[:, 0], REACTION_NAME
+        cols = [j for j, nm in enumerate(self.contact_names) if nm in set(self.tf_pairs)]
+        if not cols:
+            return None
+        return np.linalg.norm(self.contact_force[:, cols].sum(axis=1), axis=1), "+".join(
+            self.contact_names[j] for j in cols)
 
 
 @dataclass(frozen=True, eq=False)
@@ -641,17 +667,26 @@ def _contact_groups(model: Any, meta: Mapping[str, Any]) -> list[tuple[str, set[
     return groups
 
 
-def knee_loads(pkg: Any, time: np.ndarray, qpos: np.ndarray, show_progress: bool = True) -> KneeLoads:
+def knee_loads(pkg: Any, time: np.ndarray, qpos: np.ndarray, show_progress: bool = True,
+               reaction: Any = None) -> KneeLoads:
     """Ligament tensions and articular contact forces at each pose of ``qpos`` (n, nq).
 
     Ligaments: :func:`readysim_mj.knee.ligaments.ligament_forces` after ``mj_kinematics``,
-    ``mj_comPos``, ``mj_tendon``. Contact: ``mj_inverse`` at zero velocity and acceleration
-    (the soft contact force as a function of overlap), each contact's force (``mj_contactForce``,
-    rotated to the world) summed per pair, on side B; centre of pressure weighted by the normal
-    force."""
+    ``mj_comPos``, ``mj_tendon``. Contact: the knee solver's own contact law (the one that
+    settled the pose, :func:`readysim_mj.knee.equilibrium.solve_secondary`'s "auto"): the
+    elastic foundation of the contact meshes where every pair names two
+    (:mod:`readysim_mj.knee.ef_forces`; MuJoCo's convex-hull collision of a concave implant
+    or cartilage mesh would report the overlap of the hulls), else MuJoCo's soft contact from
+    ``mj_inverse`` at zero velocity and acceleration, each contact's force
+    (``mj_contactForce``, rotated to the world) summed per pair. Force on side B (casting);
+    centre of pressure weighted by the normal force. ``reaction`` (a
+    :class:`readysim_mj.so.reaction.KneeReaction` on the same frames) adds the rigid SO's
+    tibiofemoral joint reaction as the entry ``REACTION_NAME``."""
     import mujoco
 
+    from readysim_mj.knee.ef_forces import ef_generalized, pair_loads, try_ef_contacts
     from readysim_mj.knee.ligaments import ligament_forces, ligament_tendon_ids
+    from readysim_mj.so.deformable import contact_pair_roles
 
     model = pkg.model
     data = mujoco.MjData(model)
@@ -661,12 +696,15 @@ def knee_loads(pkg: Any, time: np.ndarray, qpos: np.ndarray, show_progress: bool
         lig_ids = ligament_tendon_ids(model, ligs) if ligs else None
     except ModelError:
         lig_ids, ligs = None, []
-    groups = _contact_groups(model, pkg.meta)
+    efc = try_ef_contacts(model, pkg.meta.get("contact") or {})[0]
+    groups = [(p.name, set(), set()) for p in efc.pairs] if efc is not None else \
+        _contact_groups(model, pkg.meta)
     L, P = len(ligs), len(groups)
+    extra = reaction is not None
     lf = np.zeros((n, L))
-    cf = np.zeros((n, P, 3))
-    cop = np.full((n, P, 3), np.nan)
-    cnt = np.zeros((n, P), int)
+    cf = np.zeros((n, P + extra, 3))
+    cop = np.full((n, P + extra, 3), np.nan)
+    cnt = np.zeros((n, P + extra), int)
     side: dict[tuple[int, int], tuple[int, float]] = {}
     for k, (_, a, b) in enumerate(groups):
         for ga in a:
@@ -678,7 +716,7 @@ def knee_loads(pkg: Any, time: np.ndarray, qpos: np.ndarray, show_progress: bool
         data.qpos[:] = qpos[i]
         data.qvel[:] = 0.0
         data.qacc[:] = 0.0
-        if P:
+        if P and efc is None:
             mujoco.mj_inverse(model, data)
         else:
             mujoco.mj_kinematics(model, data)
@@ -687,6 +725,17 @@ def knee_loads(pkg: Any, time: np.ndarray, qpos: np.ndarray, show_progress: bool
         if L:
             lf[i] = ligament_forces(model, data, lig_ids)
         if not P:
+            continue
+        if efc is not None:
+            ef_generalized(efc, model, data)  # each pair's result at this pose
+            res = pair_loads(efc, data)
+            for k, (name, _, _) in enumerate(groups):
+                v = res[name]
+                cf[i, k] = v["total"]
+                cnt[i, k] = v["n"]
+                if v["n"]:
+                    bid = efc.pairs[k].casting_body
+                    cop[i, k] = data.xpos[bid] + data.xmat[bid].reshape(3, 3) @ v["cop"]
             continue
         wsum = np.zeros(P)
         csum = np.zeros((P, 3))
@@ -705,10 +754,39 @@ def knee_loads(pkg: Any, time: np.ndarray, qpos: np.ndarray, show_progress: bool
             csum[k] += abs(f6[0]) * con.pos
             cnt[i, k] += 1
         ok = wsum > 0
-        cop[i, ok] = csum[ok] / wsum[ok, None]
+        cop[i, :P][ok] = csum[ok] / wsum[ok, None]
+    contact_names = tuple(g[0] for g in groups)
+    if extra:
+        if reaction.force.shape != (n, 3):
+            raise ModelError(f"knee reaction of {reaction.force.shape[0]} frames for {n} poses")
+        cf[:, P] = reaction.force
+        if reaction.point is not None:
+            cop[:, P] = reaction.point
+        contact_names += (REACTION_NAME,)
     return KneeLoads(time=np.asarray(time, float).copy(), ligament_names=tuple(ligs), ligament_force=lf,
-                     contact_names=tuple(g[0] for g in groups), contact_force=cf, contact_cop=cop,
-                     contact_count=cnt, body_weight_n=_body_weight(pkg))
+                     contact_names=contact_names, contact_force=cf, contact_cop=cop,
+                     contact_count=cnt, body_weight_n=_body_weight(pkg),
+                     contact_law="elastic foundation" if efc is not None else "mujoco" if P else "",
+                     tf_reaction_n=None if not extra else np.column_stack(
+                         [reaction.total, reaction.medial, reaction.lateral]),
+                     tf_pairs=tuple(nm for nm in contact_pair_roles(pkg.meta)[0].split(",") if nm in contact_names))
+
+
+def rigid_reaction(pkg: Any, so: Any, kin: Any, loads: Any, notes: list[str] | None = None) -> Any:
+    """The rigid SO's tibiofemoral joint reaction (:func:`readysim_mj.so.reaction.knee_reaction`)
+    on the frames of ``kin``, or None, with the reason in ``notes``, where the model's knee is
+    not one the reaction model reads (a 6-DOF right knee, tibia_r under knee_flex_r)."""
+    from readysim_mj.so.inverse_dynamics import id_model
+    from readysim_mj.so.reaction import knee_reaction, knee_reaction_model
+
+    try:
+        idm = id_model(pkg)
+        krm = knee_reaction_model(pkg, so.muscle_names, idm.coordinates)
+        return knee_reaction(krm, idm, kin, loads, so.muscle_force, _body_weight(pkg))
+    except ReadySimError as e:
+        if notes is not None:
+            notes.append(f"no tibiofemoral joint reaction: {e}")
+        return None
 
 
 def _write_knee_csv(k: KneeLoads, path: Path) -> None:
@@ -718,6 +796,9 @@ def _write_knee_csv(k: KneeLoads, path: Path) -> None:
     rows = [k.time[:, None], k.ligament_force]
     for j in range(len(k.contact_names)):
         rows += [k.contact_force[:, j], k.contact_magnitude[:, j : j + 1] / k.body_weight_n]
+    if k.tf_reaction_n is not None:
+        cols += [f"{REACTION_NAME}_{part}_BW" for part in ("total", "medial", "lateral")]
+        rows.append(np.asarray(k.tf_reaction_n, float) / k.body_weight_n)
     data = np.hstack(rows)
     with open(path, "w", encoding="utf-8") as fh:
         fh.write(",".join(cols) + "\n")
@@ -821,15 +902,22 @@ def _run_trial(cfg: PipelineConfig, pkg: Any, pkg_key: str, tc: TrialConfig, out
     else:
         state.start(f"knee/{tc.name}", kn_key)
         q_full = so.solved_q(pkg.coordinate_map().coordinates, _full_q(pkg, kin))  # the solved pose
-        knee = knee_loads(pkg, kin.time, pkg.coordinate_map().qpos(q_full))
+        reaction = rigid_reaction(pkg, so, kin, loads, notes) if cfg.so.mode == "rigid" else None
+        knee = knee_loads(pkg, kin.time, pkg.coordinate_map().qpos(q_full), reaction=reaction)
         _write_knee_csv(knee, tdir / "knee_loads.csv")
         _save_npz(knee, kn_npz)
         state.done(f"knee/{tc.name}", kn_key, time.perf_counter() - t0)
     stage_s["knee"] = time.perf_counter() - t0
     files["knee_loads"] = tdir / "knee_loads.csv"
-    if knee.contact_names:
-        notes.append("contact and ligament forces (rigid mode) are those of the IK pose of the knee: "
-                     "MuJoCo's soft contact at the overlap of that pose, not an equilibrium")
+    if knee.contact_names and cfg.so.mode == "rigid":
+        pairs = [nm for nm in knee.contact_names if nm != REACTION_NAME]
+        if pairs:
+            notes.append(f"the contact pairs' forces ({knee.contact_law}) and the ligament forces (rigid mode) are "
+                         "those of the IK pose of the knee, not an equilibrium under the muscle forces")
+        if knee.tf_reaction_n is not None:
+            notes.append(f"{REACTION_NAME}: the tibiofemoral joint reaction of the rigid SO (what the femur "
+                         "passes to the tibia once the muscles and ligaments are taken out; "
+                         "readysim_mj.so.reaction); the summary's peak TF force is its compressive total")
 
     # recording
     rec_path = None
@@ -868,7 +956,8 @@ def _measured_contact(tc: TrialConfig, knee: Any, time_s: np.ndarray) -> dict[st
     t0, t1 = right_foot_cycle(existing_datafile(read_external_loads(tc.loads)), tc.loads,
                               within=(float(time_s[0]), float(time_s[-1])))
     names = list(knee.contact_names)
-    pair = next((n for n in names if "tf" in n.lower() or "knee" in n.lower()), names[0])
+    pair = REACTION_NAME if REACTION_NAME in names else \
+        next((n for n in names if "tf" in n.lower() or "knee" in n.lower()), names[0])
     return {pair: (t0 + m.pct / 100.0 * (t1 - t0), m.total / knee.body_weight_n)}
 
 
@@ -929,14 +1018,21 @@ def trial_summary(tr: TrialResult) -> dict[str, Any]:
         "peak_muscle_N": float("nan"),
         "peak_reserve_Nm": float(np.max(np.abs(so.reserve_force))) if so.reserve_force.size else 0.0,
         "peak_contact_BW": float("nan"),
+        "peak_tf_BW": float("nan"),
+        "tf_source": "-",
         "peak_ligament_N": float(np.max(kn.ligament_force)) if kn.ligament_force.size else float("nan"),
     }
     if so.muscle_force.size:
         j = int(np.argmax(np.max(so.muscle_force, axis=0)))
         row["peak_muscle"] = so.muscle_names[j]
         row["peak_muscle_N"] = float(np.max(so.muscle_force[:, j]))
-    if kn.contact_names:
-        row["peak_contact_BW"] = float(np.max(kn.contact_magnitude) / kn.body_weight_n)
+    pairs = [j for j, nm in enumerate(kn.contact_names) if nm != REACTION_NAME]
+    if pairs:
+        row["peak_contact_BW"] = float(np.max(kn.contact_magnitude[:, pairs]) / kn.body_weight_n)
+    tf = kn.tf_force()
+    if tf is not None and tf[0].size:
+        row["peak_tf_BW"] = float(np.max(tf[0]) / kn.body_weight_n)
+        row["tf_source"] = tf[1]
     return row
 
 
@@ -947,7 +1043,7 @@ def format_summary(rows: Sequence[Mapping[str, Any]]) -> str:
             ("IK conv", "ik_converged", "{}"), ("SO conv", "so_converged", "{}"),
             ("peak muscle", "peak_muscle", "{}"), ("(N)", "peak_muscle_N", "{:.0f}"),
             ("peak reserve (N m|N)", "peak_reserve_Nm", "{:.1f}"), ("peak contact (BW)", "peak_contact_BW", "{:.2f}"),
-            ("peak ligament (N)", "peak_ligament_N", "{:.0f}")]
+            ("peak TF (BW)", "peak_tf_BW", "{:.2f}"), ("peak ligament (N)", "peak_ligament_N", "{:.0f}")]
     cells = [[h for h, _, _ in head]]
     for r in rows:
         cells.append([f.format(r[k]) if not (isinstance(r[k], float) and not np.isfinite(r[k])) else "-"

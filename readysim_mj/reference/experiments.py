@@ -187,8 +187,11 @@ def read_run_folder(path: str | Path) -> RunFolder:
         f = p / "trials" / str(t.get("trial")) / "knee_loads.csv"
         if f.is_file():
             tab = read_csv_table(f)
-            if tab.has_column("knee_contact_magnitude_BW"):
-                contact[str(t["trial"])] = (tab.time, tab.column("knee_contact_magnitude_BW"))
+            # the rigid SO's TF joint reaction where the run has one, else the knee pair's |F|
+            for col in ("tf_reaction_total_BW", "knee_contact_magnitude_BW"):
+                if tab.has_column(col):
+                    contact[str(t["trial"])] = (tab.time, tab.column(col))
+                    break
     return RunFolder(p, stage_s, trials, contact)
 
 
@@ -253,7 +256,10 @@ def run_experiments(recs: dict[str, Record], run: RunFolder | None) -> list[Repr
                                     max(0.0, hi - b) + max(0.0, a - lo), holds, ik_wall, None,
                                     "RMS marker error per trial (summary.json ik_rms_mm); "
                                     "other subject/trials than the dissertation's"))
-    peaks = [float(t["peak_contact_BW"]) for t in run.trials if t.get("peak_contact_BW") is not None]
+    # the TF force (the rigid SO's joint reaction, or the TF pairs); older run folders: any pair's peak
+    peaks = [float(t.get("peak_tf_BW", t.get("peak_contact_BW"))) for t in run.trials
+             if t.get("peak_tf_BW", t.get("peak_contact_BW")) is not None]
+    peaks = [v for v in peaks if np.isfinite(v)]
     knee_wall = sum(run.stage_s.get(f"knee/{t.get('trial')}", 0.0) for t in run.trials)
     if peaks:
         for rid in ("ch4.S1.gait.tf_contact.peak", "ch4.S2.gait.tf_contact.peak",
@@ -264,7 +270,8 @@ def run_experiments(recs: dict[str, Record], run: RunFolder | None) -> list[Repr
             ours = 100.0 * max(peaks)
             out.append(Reproduction(rid, r.quantity, r.unit, r.value, ours,
                                     difference(r.value, ours), None, knee_wall, None,
-                                    "peak |knee contact| over our gait trials (rigid SO loads)"))
+                                    "peak TF force over our gait trials (the rigid SO's joint "
+                                    "reaction; older run folders: the knee pair's |F|)"))
     r = recs.get("ch6.finding.gait_tf_two_peaks")
     if r is not None and run.contact_bw:
         t, y = next(iter(run.contact_bw.values()))

@@ -87,7 +87,7 @@ class KneeReaction:
     """Per frame (n,): total, medial, lateral compressive contact force (N); force (n, 3) and
     moment (n, 3) of the contact on the tibia at the midpoint O (world, N and N m);
     pt_force (n,) the patellar tendon force (N); body_weight_n; spacing (n,) m, the distance d
-    between the contact points across the tibial axis."""
+    between the contact points across the tibial axis; point (n, 3) m, O in the world."""
 
     time: np.ndarray
     total: np.ndarray
@@ -98,6 +98,7 @@ class KneeReaction:
     pt_force: np.ndarray
     body_weight_n: float
     spacing: np.ndarray | None = None
+    point: np.ndarray | None = None
 
     @property
     def total_bw(self) -> np.ndarray:
@@ -315,7 +316,7 @@ def knee_reaction(krm: KneeReactionModel, idm: Any, kin: Any, loads: Any, muscle
     pts = list(krm.pt_tendons)
     cm, cl, ax = (np.array(v) for v in (krm.medial_point, krm.lateral_point, krm.axis))
     out = {key: np.zeros(n) for key in ("total", "medial", "lateral", "pt", "spacing")}
-    fo, mo = np.zeros((n, 3)), np.zeros((n, 3))
+    fo, mo, po = np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3))
     jacp, jacr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
     for i in range(n):
         d.qpos[:], d.qvel[:], d.qacc[:] = qpos[i], qvel[i], qacc[i]
@@ -351,8 +352,8 @@ def knee_reaction(krm: KneeReactionModel, idm: Any, kin: Any, loads: Any, muscle
         tot, med, lat = compartment_split(f, mom, o, R @ ax, wm, wl)
         out["total"][i], out["medial"][i], out["lateral"][i], out["pt"][i] = tot, med, lat, f_pt
         out["spacing"][i] = float(np.linalg.norm(np.cross(wm - wl, R @ ax)))
-        fo[i], mo[i] = f, mom
+        fo[i], mo[i], po[i] = f, mom, o
     return KneeReaction(time=np.asarray(kin.time, float).copy(), total=out["total"],
                         medial=out["medial"], lateral=out["lateral"], force=fo, moment=mo,
                         pt_force=out["pt"], body_weight_n=float(body_weight_n),
-                        spacing=out["spacing"])
+                        spacing=out["spacing"], point=po)
