@@ -391,3 +391,17 @@ def test_so_speedup_from_the_chapter4_protocol_run(tmp_path):
     (res / "ch4.json").write_text(json.dumps({"name": "so-healthy", "kind": "validate", "metrics": m}))
     rs = reproduce(results_dir=res)
     assert rs.speedups["speedup_vs_abaqus_so"] == pytest.approx(60 * 3600 / 13 / 0.040)  # bench so
+
+
+def test_ik_speedup_from_the_run_folder_before_bench_ik(tmp_path):
+    """speedup_vs_abaqus_ik takes the pipeline's IK stage (a whole trial, the knee's secondary
+    motion from its equilibrium) over bench ik's rigid-knee frames; bench ik without a run."""
+    res = _results(tmp_path)
+    (res / "bench_ik.json").write_text(json.dumps({"name": "ik", "kind": "bench",
+                                                   "metrics": {"ours_fps": 400.0}}))
+    run, _, _ = _run(tmp_path)  # IK stage 10.1 s for 101 frames
+    rs = reproduce(run_dir=run, results_dir=res)
+    assert rs.speedups["speedup_vs_abaqus_ik"] == pytest.approx(40 * 3600 / 36 / 0.1)
+    assert rs.sources["speed:speedup_vs_abaqus_ik"] == "run folder ik s/frame"
+    rs = reproduce(results_dir=res)
+    assert rs.speedups["speedup_vs_abaqus_ik"] == pytest.approx(40 * 3600 / 36 * 400.0)

@@ -738,6 +738,14 @@ def reproduce(records: Sequence[Record] | None = None, run_dir: str | Path | Non
             # the dissertation's own protocol (deformable SO, gait time points): per time point
             speed["speedup_vs_abaqus_so"] = float(sum(rec.values) * 3600.0 / SO_RUNTIME[1] / per_pt)
             speed_src["speedup_vs_abaqus_so"] = "so-healthy@ch4 so_wall_s / frames (deformable SO)"
+    ik_run = per_frame_seconds(run, "ik") if run is not None else None
+    rec = recs.get(IK_RUNTIME[0])
+    if ik_run and rec is not None and rec.value is not None:
+        # a whole gait trial's marker IK with the knee's secondary motion from its equilibrium
+        # (the pipeline's IK stage) before bench ik's rigid-knee frames
+        speed["speedup_vs_abaqus_ik"] = float(sum(rec.values) * 3600.0 / IK_RUNTIME[1] / ik_run)
+        speed_src["speedup_vs_abaqus_ik"] = "run folder ik s/frame"
+    if res is not None:
         for key, (rid, npts), check, metric, to_s in (
                 ("speedup_vs_abaqus_so", SO_RUNTIME, "bench:so", "deformable_median_ms", 1e-3),
                 ("speedup_vs_abaqus_so", SO_RUNTIME, "bench:so", "rigid_median_ms", 1e-3),
@@ -750,8 +758,7 @@ def reproduce(records: Sequence[Record] | None = None, run_dir: str | Path | Non
             speed[key] = float(sum(r.values) * 3600.0 / npts / ours_s)
             speed_src[key] = f"{check} {metric}"
     if run is not None:
-        for key, (rid, npts), stage in (("speedup_vs_abaqus_so", SO_RUNTIME, "so"),
-                                        ("speedup_vs_abaqus_ik", IK_RUNTIME, "ik")):
+        for key, (rid, npts), stage in (("speedup_vs_abaqus_so", SO_RUNTIME, "so"),):
             ours = per_frame_seconds(run, stage)
             r = recs.get(rid)
             if ours and key not in speed and r is not None and r.value is not None:
