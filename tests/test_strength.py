@@ -276,3 +276,39 @@ def test_default_model_calibration(shared_data: Path) -> None:
     for n in ("vasmed_s_r", "vasint_r"):  # slack over the whole range with Table 3.1's l_ts
         j = ext.muscle_names.index(n)
         assert ext.muscle_force_n[:, j].max() > 100.0
+
+
+def test_stalled_state_solve_is_continued_in_load_fractions(monkeypatch):
+    """A deformable state whose solve stalls (or raises) at the full load is reached by raising
+    the muscle and strap forces in fractions, each solve warm-started from the last; a solve
+    that converges at once is not repeated; without steps the plain result (or error) stands."""
+    import readysim_mj.knee.equilibrium as eq
+    from readysim_mj.errors import SolverError
+
+    calls = []
+
+    def fake(view, q, loads, init=None, contact="mujoco"):
+        f = loads.muscle_forces["m"] / 100.0
+        assert loads.external[0].force[0] / 10.0 == pytest.approx(f)  # the strap scaled alike
+        calls.append((round(f, 2), float(np.asarray(init)[0])))
+        if f == 1.0 and float(np.asarray(init)[0]) < 0.7:  # full load from far away: stalls
+            if mode["raise"]:
+                raise SolverError("pulled to a range limit")
+            return SimpleNamespace(converged=False, residual_norm=50.0, secondary=np.array([0.1]))
+        return SimpleNamespace(converged=True, residual_norm=0.5, secondary=np.array([f]))
+
+    monkeypatch.setattr(eq, "solve_secondary", fake)
+    loads = eq.Loads(external=(eq.BodyLoad("tibia_r", force=(10.0, 0.0, 0.0)),), muscle_forces={"m": 100.0})
+    for raise_ in (False, True):
+        mode = {"raise": raise_}
+        calls.clear()
+        e = dy._solve_continued(None, np.zeros(3), loads, np.array([0.0]), "mujoco")
+        assert e.converged and calls == [(1.0, 0.0), (0.25, 0.0), (0.5, 0.25), (0.75, 0.5), (1.0, 0.75)]
+    calls.clear()
+    assert dy._solve_continued(None, np.zeros(3), loads, np.array([0.9]), "mujoco").converged
+    assert calls == [(1.0, 0.9)]
+    mode = {"raise": False}
+    assert not dy._solve_continued(None, np.zeros(3), loads, np.array([0.0]), "mujoco", steps=False).converged
+    mode = {"raise": True}
+    with pytest.raises(SolverError, match="range limit"):
+        dy._solve_continued(None, np.zeros(3), loads, np.array([0.0]), "mujoco", steps=False)

@@ -70,6 +70,9 @@ PASSIVE_GRID_DEG = tuple(float(a) for a in range(0, 135, 5))
 PATH_DEGREE = 5  # polynomial degree of the passive path s_p(theta)
 STRAP_FRACTION = 0.9  # strap position: fraction of the knee-centre -> ankle-centre distance
 PASSIVE_ACTIVATION = 0.05
+# load fractions of the continuation when a deformable state's solve stalls (_solve_continued)
+CONTINUATION_STEPS = (0.25, 0.5, 0.75)
+MAX_CONTINUATIONS = 2  # per state: the fixed point's solves that may use it
 FORCE_RTOL = 2e-3  # fixed point: tendon forces settled to force_tol or this fraction of the largest
 ANTAGONIST_ACTIVATION = 0.05
 GASTROC_ACTIVATION = {"extension": 0.05, "flexion": 0.30}
@@ -626,6 +629,7 @@ def _deformable_point(st: _Setup, q0: np.ndarray, names, tids, hp, a, max_it: in
     it = 0
     e = None
     S = 0.0
+    continuations = MAX_CONTINUATIONS  # a state that stalls even so is not retried each iteration
     while it < max_it:
         it += 1
         L, _ = _lengths_and_jac(st, q, tids)
@@ -648,7 +652,9 @@ def _deformable_point(st: _Setup, q0: np.ndarray, names, tids, hp, a, max_it: in
                                          point=tuple(strap["point_local"])),),
                       muscle_forces=dict(zip(names, F, strict=True)), gravity=False)
         try:
-            e = solve_secondary(st.view, q, loads, init=q[vidx], contact=contact)
+            e = _solve_continued(st.view, q, loads, q[vidx], contact, steps=continuations > 0)
+            if not e.converged:
+                continuations -= 1
         except ReadySimError:
             e = None
             break
@@ -666,6 +672,50 @@ def _deformable_point(st: _Setup, q0: np.ndarray, names, tids, hp, a, max_it: in
     return {"F": F_use, "q": q, "S": S, "g": g, "arm": R_arm * _hinge_sign(st, _joint_of(st, f"knee_flex_{st.side}")),
             "converged": ok, "iterations": it, "r": r,
             "tau_passive": -tau_need - tau_mus}
+
+
+def _solve_continued(view, q: np.ndarray, loads, init: np.ndarray, contact: str, steps: bool = True):
+    """``solve_secondary`` at ``loads``; where that does not converge from ``init`` (the full
+    max-isometric load applied at once from the passive pose can stall Levenberg-Marquardt on
+    the rough contact) or raises, continuation: the muscle and strap forces raised in
+    ``CONTINUATION_STEPS`` fractions, each solve warm-started from the last converged one,
+    then the full loads again; the better of the two final solves (converged, else the lower
+    residual) is returned; ``steps`` False: the plain solve only."""
+    import dataclasses
+
+    from readysim_mj.knee.equilibrium import solve_secondary
+
+    err: ReadySimError | None = None
+    try:
+        e = solve_secondary(view, q, loads, init=init, contact=contact)
+    except ReadySimError as exc:  # e.g. pulled to a coordinate's range limit
+        e, err = None, exc
+    if e is not None and (e.converged or not steps):
+        return e
+    if not steps:
+        raise err
+    x = np.asarray(init, float)
+    for f in CONTINUATION_STEPS:
+        part = dataclasses.replace(
+            loads, muscle_forces={k: f * v for k, v in loads.muscle_forces.items()},
+            external=tuple(dataclasses.replace(b, force=tuple(f * np.asarray(b.force, float)),
+                                               torque=tuple(f * np.asarray(b.torque, float)))
+                           for b in loads.external))
+        try:
+            r = solve_secondary(view, q, part, init=x, contact=contact)
+        except ReadySimError:
+            break
+        if r.converged:
+            x = r.secondary
+    try:
+        e2 = solve_secondary(view, q, loads, init=x, contact=contact)
+    except ReadySimError:
+        if e is None:
+            raise err from None
+        return e
+    if e is None:
+        return e2
+    return e2 if e2.converged or e2.residual_norm < e.residual_norm else e
 
 
 def _world_dir(st: _Setup, q: np.ndarray, strap: dict) -> np.ndarray:
