@@ -616,7 +616,7 @@ def isometric_torques(
 
 def _deformable_point(st: _Setup, q0: np.ndarray, names, tids, hp, a, max_it: int,
                       force_tol: float, contact: str = ISOMETRIC_CONTACT) -> dict[str, Any]:
-    from readysim_mj.knee.equilibrium import BodyLoad, Loads, solve_secondary
+    from readysim_mj.knee.equilibrium import BodyLoad, Loads
 
     view_sec = [c["name"] for c in st.view.meta["coordinates"] if c["role"] == "secondary"]
     vidx = np.array([st.cmap.index(nm) for nm in view_sec])
