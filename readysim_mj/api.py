@@ -157,7 +157,9 @@ def so(model: Any, kinematics: Any, external_loads: Any = None, *, mode: str = "
 
     ``mode``: 'rigid' (coordinates prescribed) or 'deformable' (the knee's secondary coordinates
     solved in equilibrium with the activations; ligament and contact loads at the solved pose;
-    check ``result.converged`` per frame). ``reserves``: a ForceSet XML path (completed with a 1 N m reserve on every unlocked
+    check ``result.converged`` per frame); rigid mode adds the tibiofemoral joint reaction of
+    the SO (``knee.tf_reaction_n``, where the model has a 6-DOF right knee), since the pose's
+    contact overlap is no load. ``reserves``: a ForceSet XML path (completed with a 1 N m reserve on every unlocked
     coordinate it leaves out), a sequence of Reserve, or None (one 1 N m coordinate reserve per
     coordinate). Returns a :class:`StaticOptimization`."""
     import mujoco
