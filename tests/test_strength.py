@@ -312,3 +312,40 @@ def test_stalled_state_solve_is_continued_in_load_fractions(monkeypatch):
     mode = {"raise": True}
     with pytest.raises(SolverError, match="range limit"):
         dy._solve_continued(None, np.zeros(3), loads, np.array([0.0]), "mujoco", steps=False)
+
+
+def test_unconverged_state_is_retried_from_the_neighbouring_angle(toy: ModelPackage, monkeypatch) -> None:
+    """A deformable state that does not converge from the passive pose is tried again from the
+    last converged angle's state; the retry's result counts only if it converges, its
+    iterations always."""
+    real = dy._deformable_point
+    calls = []
+
+    def flaky(st, q0, *args, start=None, **kw):
+        res = real(st, q0, *args, start=start, **kw)
+        ang = round(float(np.degrees(q0[st.i_flex])))
+        calls.append((ang, start))
+        # 45 deg stalls from the passive pose only; 90 deg from its neighbour too
+        if (start is None and ang in (45, 90)) or (start is not None and ang == 90):
+            return {**res, "converged": False}
+        return res
+
+    monkeypatch.setattr(dy, "_deformable_point", flaky)
+    r = dy.isometric_torques(toy, ANGLES, "extension", knee="deformable")
+    assert [c[0] for c in calls] == [10, 45, 45, 90, 90]
+    assert calls[2][1] is not None and calls[4][1] is not None  # the retries start elsewhere
+    assert r.converged.tolist() == [True, True, False]
+    assert r.iterations[1] > r.iterations[0] and r.iterations[2] > r.iterations[0]
+    # the first angle stalls: after the sweep it is tried from the next converged angle
+    calls.clear()
+
+    def first_stalls(st, q0, *args, start=None, **kw):
+        res = real(st, q0, *args, start=start, **kw)
+        ang = round(float(np.degrees(q0[st.i_flex])))
+        calls.append((ang, start))
+        return {**res, "converged": False} if (start is None and ang == 10) else res
+
+    monkeypatch.setattr(dy, "_deformable_point", first_stalls)
+    r = dy.isometric_torques(toy, ANGLES, "extension", knee="deformable")
+    assert [c[0] for c in calls] == [10, 45, 90, 10] and calls[3][1] is not None
+    assert r.converged.all()

@@ -532,7 +532,10 @@ def isometric_torques(
     "deformable"; ``fix_rotation`` (deformable): internal-external rotation held at its
     passive value (3.3.6). Fixed point: until the tendon forces change by <= max(``force_tol``
     [N], FORCE_RTOL x the largest force) between iterations (at most ``max_fixed_point``
-    solves; the update is relaxed by half after a change grows). ``contact``: the deformable
+    solves; the update is relaxed by half after a change grows); a state that does not converge
+    from the passive pose is tried again from the last converged angle's state, and after the
+    sweep from the next converged angle's (continuation in angle; ``iterations`` counts every
+    try). ``contact``: the deformable
     state's contact model (``solve_secondary``): MuJoCo's calibrated soft contact by default,
     ISOMETRIC_CONTACT; the elastic foundation ("auto" on mesh pairs) does not converge under
     the protocol's loads (lenhart2015, 60 deg extension: -8404 N m unconverged, against
@@ -576,10 +579,39 @@ def isometric_torques(
     ap = np.zeros(n)
     L_all = np.zeros((n, m))
     ln_all = np.zeros((n, m))
-    for k in range(n):
+    states: dict[int, dict[str, Any]] = {}  # converged deformable states by angle index
+
+    def passive_pose(k: int) -> np.ndarray:
         q = st.base.copy()
         q[st.i_flex] = np.radians(ang[k])
         q[st.sec_idx] = s_p[k]
+        return q
+
+    def from_neighbour(k: int, j: int) -> dict[str, Any]:
+        """The fixed point at angle k started from the converged state j, shifted by the
+        passive path between the two angles (continuation in angle)."""
+        q = passive_pose(k)
+        start = q.copy()
+        start[st.sec_idx] = states[j]["q"][st.sec_idx] + (s_p[k] - s_p[j])
+        return _deformable_point(st, q, names, tids, hp, a, max_fixed_point, force_tol, contact,
+                                 start=start)
+
+    def store(k: int, res: dict[str, Any]) -> None:
+        F_all[k], r_all[k], sec[k] = res["F"], res["r"], res["q"][st.sec_idx]
+        conv[k] = res["converged"]
+        L_all[k] = _lengths_and_jac(st, res["q"], tids)[0]
+        ln_all[k] = _hill_state(hp, L_all[k], a).norm_fiber_length
+        strap_f[k], strap_arm[k] = res["S"], res["arm"]
+        torque[k] = -sign * res["S"] * res["arm"]
+        tau_gen[k] = -sign * res["S"] * res["g"]
+        passive_t[k] = sign * res["tau_passive"]
+        if i_tx >= 0:
+            ap[k] = 1000.0 * (res["q"][st.sec_idx[i_tx]] - s_p[k][i_tx])
+        if res["converged"]:
+            states[k] = res
+
+    for k in range(n):
+        q = passive_pose(k)
         if knee == "prescribed":
             L, J = _lengths_and_jac(st, q, tids)
             hs = _hill_state(hp, L, a)
@@ -594,16 +626,22 @@ def isometric_torques(
             conv[k] = bool(path.converged[np.argmin(np.abs(path.angles_deg - ang[k]))])
             continue
         res = _deformable_point(st, q, names, tids, hp, a, max_fixed_point, force_tol, contact)
-        F_all[k], r_all[k], sec[k] = res["F"], res["r"], res["q"][st.sec_idx]
-        conv[k], iters[k] = res["converged"], res["iterations"]
-        L_all[k] = _lengths_and_jac(st, res["q"], tids)[0]
-        ln_all[k] = _hill_state(hp, L_all[k], a).norm_fiber_length
-        strap_f[k], strap_arm[k] = res["S"], res["arm"]
-        torque[k] = -sign * res["S"] * res["arm"]
-        tau_gen[k] = -sign * res["S"] * res["g"]
-        passive_t[k] = sign * res["tau_passive"]
-        if i_tx >= 0:
-            ap[k] = 1000.0 * (res["q"][st.sec_idx[i_tx]] - s_p[k][i_tx])
+        iters[k] = res["iterations"]
+        if not res["converged"] and states:
+            again = from_neighbour(k, max(states))  # the last converged angle before this one
+            iters[k] += again["iterations"]
+            res = again if again["converged"] else res
+        store(k, res)
+    if knee == "deformable":
+        # backward: an angle still unconverged before a converged one, from its next neighbour
+        for k in range(n - 1, -1, -1):
+            later = [j for j in states if j > k]
+            if conv[k] or not later:
+                continue
+            again = from_neighbour(k, min(later))
+            iters[k] += again["iterations"]
+            if again["converged"]:
+                store(k, again)
     return IsometricResult(
         direction=direction, knee=knee, side=side, hip_flexion_deg=float(hip_flexion_deg),
         flexion_deg=ang, torque_nm=torque, muscle_names=names, activation=a,
@@ -615,13 +653,18 @@ def isometric_torques(
 
 
 def _deformable_point(st: _Setup, q0: np.ndarray, names, tids, hp, a, max_it: int,
-                      force_tol: float, contact: str = ISOMETRIC_CONTACT) -> dict[str, Any]:
+                      force_tol: float, contact: str = ISOMETRIC_CONTACT,
+                      start: np.ndarray | None = None) -> dict[str, Any]:
+    """The fixed point at the passive pose ``q0`` (the strap is fixed to the tibia there);
+    ``start``: coordinates whose solved secondary values start the iteration instead of q0's."""
     from readysim_mj.knee.equilibrium import BodyLoad, Loads
 
     view_sec = [c["name"] for c in st.view.meta["coordinates"] if c["role"] == "secondary"]
     vidx = np.array([st.cmap.index(nm) for nm in view_sec])
     strap = _strap(st, q0)  # fixed in the tibia's frame at the passive pose
     q = q0.copy()
+    if start is not None:
+        q[vidx] = np.asarray(start, float)[vidx]
     F_prev = None
     relax = 1.0
     last_change = np.inf
