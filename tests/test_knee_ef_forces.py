@@ -416,3 +416,17 @@ def test_pipeline_knee_loads_use_the_solvers_contact_law(cap):
     q2[cap.coordinate_map().links[1].qpos_adr] += 0.005
     far = knee_loads(cap, np.zeros(1), q2[None], show_progress=False)
     assert np.all(far.contact_force == 0) and np.all(np.isnan(far.contact_cop))
+
+
+def test_holding_force_uses_the_contact_law_of_the_solve(cap):
+    """The generalized force that holds a solved pose is evaluated with the contact law that
+    solved it: zero on a free coordinate at its elastic-foundation equilibrium, the whole
+    contact force when the other law (no MuJoCo contact on this rig) is asked instead."""
+    from readysim_mj.muscles.moment_arms import holding_force
+
+    e = solve_secondary(cap, None, init={"x": 0.0005, "z": 0.0}, contact="ef")
+    assert e.converged, e.reason
+    same = holding_force(cap, e.coordinates, None, "z", contact="ef")
+    other = holding_force(cap, e.coordinates, None, "z", contact="mujoco")
+    assert abs(same) <= 0.2  # the solver's force tolerance (0.1 N) with margin
+    assert abs(other) == pytest.approx(e.contacts["c"].magnitude, rel=0.02)

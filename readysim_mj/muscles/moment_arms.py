@@ -203,15 +203,17 @@ def with_roles(pkg, *, secondary: Sequence[str] = (), primary: Sequence[str] = (
     return ModelView(model=pkg.model, cmap=cmap, meta=meta, path=getattr(pkg, "path", None))
 
 
-def holding_force(pkg, coordinates: np.ndarray, loads, coordinate: str = "knee_flex_r") -> float:
+def holding_force(pkg, coordinates: np.ndarray, loads, coordinate: str = "knee_flex_r",
+                  contact: str = "auto") -> float:
     """Generalized force [N m or N] on ``coordinate`` that holds the full coordinate vector
     ``coordinates`` under ``loads`` (zero velocity): ``J_map^T (qfrc_inverse - qfrc_loads)``
     along the coordinate, i.e. what a dynamometer applies; the muscles' torque is its negative
-    where the rest of the system is in equilibrium."""
+    where the rest of the system is in equilibrium. ``contact``: the contact law, the one the
+    pose was solved with (``solve_secondary``): the two laws' contact forces differ at a pose."""
     from readysim_mj.knee.equilibrium import evaluate_residual, secondary_names
 
     view = pkg if coordinate in secondary_names(pkg.meta) else with_roles(pkg, secondary=(coordinate,))
-    r = evaluate_residual(view, np.asarray(coordinates, float), loads)
+    r = evaluate_residual(view, np.asarray(coordinates, float), loads, contact=contact)
     return float(r[secondary_names(view.meta).index(coordinate)])
 
 
@@ -368,7 +370,7 @@ def effective_moment_arms(
         prev = e0
         if e0 is not None:
             X0[i] = e0.secondary
-        t0 = holding_force(view, q0, loads[i], coordinate)
+        t0 = holding_force(view, q0, loads[i], coordinate, contact=contact)
         tau0[i] = t0
         R0[i] = tendon_moment_arms(pkg, q0[None, :], names, (coordinate,)).moment_arm[0, :, 0]
         for j, mname in enumerate(names):
@@ -386,7 +388,7 @@ def effective_moment_arms(
                 solves += 1
                 good = good and okk
                 fs.append(k * dF)
-                taus.append(holding_force(view, qk, lp, coordinate))
+                taus.append(holding_force(view, qk, lp, coordinate, contact=contact))
             if len(fs) < 2 or (scheme == "central" and len(fs) < 3):
                 continue
             R[i, j] = -_slope(np.array(fs), np.array(taus), scheme)
