@@ -162,6 +162,26 @@ def test_metrics_and_report(result, tmp_path):
     assert paths["figure"].stat().st_size > 1000
 
 
+def test_unconverged_states_are_no_result(result):
+    """A deformable state that did not converge (its torque and AP translation garbage) is
+    left out of the peaks, the changes and the AP peak."""
+    import dataclasses
+
+    conv = {k: np.asarray(v, bool).copy() for k, v in result.converged.items()}
+    conv["flexion_deformable"][:] = True
+    conv["flexion_deformable"][1] = False
+    flex = np.asarray(result.flex_deformable, float).copy()
+    flex[1] = 1e4
+    ap = np.asarray(result.tibia_ap_flex_mm, float).copy()
+    ap[1] = -500.0
+    bad = dataclasses.replace(result, converged=conv, flex_deformable=flex, tibia_ap_flex_mm=ap)
+    m = chapter3_metrics(bad)
+    keep = [0, 2]
+    assert m["flex_peak_deformable_nm"] == pytest.approx(float(np.max(flex[keep])))
+    assert m["tibia_ap_peak_mm"] == pytest.approx(float(np.min(ap[keep])))
+    assert m["converged_flexion_deformable"] == 2
+
+
 def test_dissertation_values_cite_the_text():
     ref = dissertation_values()
     assert ref["ham_ma_rms_change_mm"]["value"] == pytest.approx(9.8)

@@ -344,7 +344,16 @@ def chapter3_metrics(r: Chapter3Result) -> dict[str, Any]:
     dp = np.array([_rms(r.path_ma_active[:, j] - r.path_ma_passive[:, j]) * 1000 for j in range(len(grp))])
     out["quad_path_ma_rms_change_mm"] = _nan(np.nanmean, dp[grp == "extensor"])
     out["ham_path_ma_rms_change_mm"] = _nan(np.nanmean, dp[grp == "flexor"])
-    for task, dfm, pre in (("ext", r.ext_deformable, r.ext_prescribed), ("flex", r.flex_deformable, r.flex_prescribed)):
+    def held(v: np.ndarray, key: str) -> np.ndarray:
+        """``v`` where the state ``key`` converged (NaN elsewhere: an unconverged state's
+        torque or translation is no result)."""
+        ok = r.converged.get(key)
+        return np.where(np.asarray(ok, bool), np.asarray(v, float), np.nan) if ok is not None else v
+
+    ext_d, ext_p = held(r.ext_deformable, "extension_deformable"), held(r.ext_prescribed, "extension_prescribed")
+    flex_d, flex_p = held(r.flex_deformable, "flexion_deformable"), held(r.flex_prescribed, "flexion_prescribed")
+    ap_flex, ap_ext = held(r.tibia_ap_flex_mm, "flexion_deformable"), held(r.tibia_ap_ext_mm, "extension_deformable")
+    for task, dfm, pre in (("ext", ext_d, ext_p), ("flex", flex_d, flex_p)):
         pd, ad = _peak(a, dfm)
         pp, ap = _peak(a, pre)
         out[f"{task}_peak_deformable_nm"], out[f"{task}_peak_deformable_deg"] = pd, ad
@@ -352,13 +361,14 @@ def chapter3_metrics(r: Chapter3Result) -> dict[str, Any]:
         out[f"{task}_torque_rms_diff_nm"] = _rms(dfm - pre)
         key = "flex_torque_increase_pct" if task == "flex" else "ext_torque_change_pct"
         out[key] = _pct(pd, pp)
-    out["ext_torque_change_60deg_pct"] = _pct(_at(a, r.ext_deformable, 60.0), _at(a, r.ext_prescribed, 60.0))
-    out["flex_torque_change_30deg_pct"] = _pct(_at(a, r.flex_deformable, 30.0), _at(a, r.flex_prescribed, 30.0))
+    out["ext_torque_change_60deg_pct"] = _pct(_at(a, ext_d, 60.0), _at(a, ext_p, 60.0))
+    out["flex_torque_change_30deg_pct"] = _pct(_at(a, flex_d, 30.0), _at(a, flex_p, 30.0))
     out["ext_muscle_force_change_pct"] = _pct(r.force_sum["extension_deformable"], r.force_sum["extension_prescribed"])
     out["flex_muscle_force_change_pct"] = _pct(r.force_sum["flexion_deformable"], r.force_sum["flexion_prescribed"])
-    out["tibia_ap_peak_mm"], out["tibia_ap_peak_deg"] = _peak(a, r.tibia_ap_flex_mm, lowest=True)
-    out["tibia_ap_ext_peak_mm"], out["tibia_ap_ext_peak_deg"] = _peak(a, r.tibia_ap_ext_mm, lowest=True)
-    out["tibia_ap_flex_posterior_fraction"] = float(np.mean(r.tibia_ap_flex_mm[np.isfinite(r.tibia_ap_flex_mm)] < 0))
+    out["tibia_ap_peak_mm"], out["tibia_ap_peak_deg"] = _peak(a, ap_flex, lowest=True)
+    out["tibia_ap_ext_peak_mm"], out["tibia_ap_ext_peak_deg"] = _peak(a, ap_ext, lowest=True)
+    fin = ap_flex[np.isfinite(ap_flex)]
+    out["tibia_ap_flex_posterior_fraction"] = float(np.mean(fin < 0)) if fin.size else float("nan")
     for k, v in r.converged.items():
         out[f"converged_{k}"] = int(np.sum(v))
     for k, v in r.state_residual_nm.items():
