@@ -427,9 +427,10 @@ def test_lenhart_quick_run(shared_data, tmp_path):
     assert np.mean(tr.so.converged) > 0.9
     assert res.report is not None and res.report.is_file()
     assert all(0.9 < r["factor"] < 1.1 for r in res.scale_table)
-    # the 6-DOF knee's rigid SO has its TF joint reaction; the pairs use the elastic foundation
-    assert tr.knee.tf_reaction_n is not None and tr.knee.contact_law == "elastic foundation"
-    assert 0.5 < np.max(tr.knee.tf_reaction_n[:, 0]) / tr.knee.body_weight_n < 8.0
+    # the pairs use the elastic foundation; lenhart2015's 6-DOF knee sits on tibia_proximal_r,
+    # a layout the reaction model does not read yet: the run says so instead of a TF reaction
+    assert tr.knee.contact_law == "elastic foundation" and tr.knee.tf_reaction_n is None
+    assert any(n.startswith("no tibiofemoral joint reaction: body 'tibia_r'") for n in tr.notes)
 
 
 @pytest.mark.shared_data
