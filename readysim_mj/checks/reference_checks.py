@@ -56,6 +56,9 @@ def validate_reference(ctx: CheckContext) -> CheckResult:
     notes.append("speedup_vs_abaqus_so: the dissertation's SO coupled to the deformable Abaqus knee "
                  "(ch4: 60 h / 13 time points) per time point / ours per frame, from "
                  + rs.sources.get("speed:speedup_vs_abaqus_so", "nothing (no bench so / run folder)"))
+    notes.append("speedup_vs_abaqus_ik: the dissertation's kinematics estimation in Abaqus "
+                 "(ch6: 40 h / 36 time points) per time point / ours per frame, from "
+                 + rs.sources.get("speed:speedup_vs_abaqus_ik", "nothing (no bench ik / run folder)"))
     thresholds = {"records": (">=", 60), "reproduced": (">=", 25)}
     tables = {"reproduced": [{"record_id": r.record_id, "abaqus": r.abaqus, "ours": r.ours,
                               "difference": r.difference, "holds": r.holds, "echo": r.echo,
