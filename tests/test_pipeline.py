@@ -427,10 +427,11 @@ def test_lenhart_quick_run(shared_data, tmp_path):
     assert np.mean(tr.so.converged) > 0.9
     assert res.report is not None and res.report.is_file()
     assert all(0.9 < r["factor"] < 1.1 for r in res.scale_table)
-    # the pairs use the elastic foundation; lenhart2015's 6-DOF knee sits on tibia_proximal_r,
-    # a layout the reaction model does not read yet: the run says so instead of a TF reaction
-    assert tr.knee.contact_law == "elastic foundation" and tr.knee.tf_reaction_n is None
-    assert any(n.startswith("no tibiofemoral joint reaction: body 'tibia_r'") for n in tr.notes)
+    # the pairs use the elastic foundation; the rigid SO's TF joint reaction is read on the body
+    # of knee_flex_r (lenhart2015: tibia_proximal_r, which carries the tibial cartilage)
+    assert tr.knee.contact_law == "elastic foundation" and tr.knee.tf_reaction_n is not None
+    tf = tr.knee.tf_reaction_n[:, 0] / tr.knee.body_weight_n
+    assert np.all(np.isfinite(tf)) and 0.05 < np.max(tf) < 8.0
 
 
 @pytest.mark.shared_data
@@ -496,8 +497,8 @@ def test_measured_contact_on_the_gait_cycle_time_axis(tmp_path):
 def test_knee_loads_carry_the_rigid_reaction(run, tmp_path):
     """The rigid SO's TF joint reaction rides along the knee loads as their own entry: in the
     CSV, as the summary's peak TF force (never the peak pair contact), keyed for the measured
-    force; a reaction of other frames is refused. The built-in knee has no 6-DOF tibia, which
-    the run's notes say."""
+    force; a reaction of other frames is refused. The built-in knee has no tibial contact mesh
+    for the medial/lateral split, which the run's notes say."""
     from types import SimpleNamespace
 
     from readysim_mj.errors import ModelError
@@ -512,7 +513,7 @@ def test_knee_loads_carry_the_rigid_reaction(run, tmp_path):
 
     tr = run.trials[0]
     assert tr.knee.tf_reaction_n is None
-    assert any(nt.startswith("no tibiofemoral joint reaction") and "6-DOF" in nt for nt in tr.notes)
+    assert any(nt.startswith("no tibiofemoral joint reaction") and "contact mesh" in nt for nt in tr.notes)
     pkg, kin = run.package, tr.kinematics
     n = kin.n
     total = np.linspace(100.0, 700.0, n)
