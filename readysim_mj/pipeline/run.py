@@ -775,19 +775,14 @@ def knee_loads(pkg: Any, time: np.ndarray, qpos: np.ndarray, show_progress: bool
 def rigid_reaction(pkg: Any, so: Any, kin: Any, loads: Any, notes: list[str] | None = None) -> Any:
     """The rigid SO's tibiofemoral joint reaction (:func:`readysim_mj.so.reaction.knee_reaction`)
     on the frames of ``kin``, or None, with the reason in ``notes``, where the model's knee is
-    not one the reaction model reads (a 6-DOF right knee: the body of the knee_flex_r joint,
-    with the tibial contact mesh; DM.osim's tibia_r, lenhart2015's tibia_proximal_r)."""
-    import mujoco
-
+    not one the reaction model reads (a 6-DOF right knee under knee_flex_r with a tibial
+    contact mesh)."""
     from readysim_mj.so.inverse_dynamics import id_model
     from readysim_mj.so.reaction import knee_reaction, knee_reaction_model
 
-    m = pkg.model
-    jid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "knee_flex_r")
-    tibia = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, int(m.jnt_bodyid[jid])) if jid >= 0 else "tibia_r"
     try:
         idm = id_model(pkg)
-        krm = knee_reaction_model(pkg, so.muscle_names, idm.coordinates, tibia=tibia)
+        krm = knee_reaction_model(pkg, so.muscle_names, idm.coordinates)
         return knee_reaction(krm, idm, kin, loads, so.muscle_force, _body_weight(pkg))
     except ReadySimError as e:
         if notes is not None:

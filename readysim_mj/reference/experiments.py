@@ -257,9 +257,8 @@ def run_experiments(recs: dict[str, Record], run: RunFolder | None) -> list[Repr
                                     "RMS marker error per trial (summary.json ik_rms_mm); "
                                     "other subject/trials than the dissertation's"))
     # the TF force (the rigid SO's joint reaction, or the TF pairs); older run folders: any pair's peak
-    peaks = [float(t.get("peak_tf_BW", t.get("peak_contact_BW"))) for t in run.trials
-             if t.get("peak_tf_BW", t.get("peak_contact_BW")) is not None]
-    peaks = [v for v in peaks if np.isfinite(v)]
+    tf = (t.get("peak_tf_BW", t.get("peak_contact_BW")) for t in run.trials)
+    peaks = [float(v) for v in tf if v is not None and np.isfinite(v)]
     knee_wall = sum(run.stage_s.get(f"knee/{t.get('trial')}", 0.0) for t in run.trials)
     if peaks:
         for rid in ("ch4.S1.gait.tf_contact.peak", "ch4.S2.gait.tf_contact.peak",

@@ -216,14 +216,21 @@ def _joint_dofs(model: Any, body: int) -> list[int]:
 
 
 def knee_reaction_model(pkg: Any, muscle_names: Sequence[str], coordinates: Sequence[str], *,
-                        tibia: str = "tibia_r", patella: str = "patella_r",
+                        tibia: str | None = None, patella: str = "patella_r",
                         flexion: str = "knee_flex_r", tibial_mesh: str | None = None,
                         pt_prefix: str = "PT", qpos: np.ndarray | None = None) -> KneeReactionModel:
     """The reaction model of a converted OpenSim-JAM right knee (package ``pkg``, the SO's
     muscles and coordinates). Muscles are sorted by their tendon Jacobian at ``qpos`` (default
     the package's default pose): nonzero on the tibia's dofs = direct, on the patella's =
-    patellar. The tibial mesh: the contact mesh on the tibia (meta['contact']['meshes'])."""
+    patellar. The tibial mesh: the contact mesh on the tibia (meta['contact']['meshes']).
+    ``tibia``: the body the knee's 6 DOFs move, by default the body of the ``flexion`` joint
+    (DM.osim: tibia_r; lenhart2015: tibia_proximal_r, which carries the tibial cartilage)."""
     m = pkg.model
+    if tibia is None:
+        jf = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, flexion)
+        if jf < 0:
+            raise ModelError(f"the model has no joint {flexion!r}; expected the knee flexion hinge")
+        tibia = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, int(m.jnt_bodyid[jf]))
     tid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, tibia)
     pid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, patella)
     if tid < 0:
