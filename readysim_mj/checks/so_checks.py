@@ -349,11 +349,15 @@ def _converted(ctx: CheckContext, folder: str, model: str) -> Any:
 
 
 def _stance_inputs(pkg: Any, trc: Path, xml: Path, side_body: str, n_frames: int | None,
-                   step: int, pad_s: float = 0.06, single_support: bool = False) -> dict[str, Any]:
+                   step: int, pad_s: float = 0.06, single_support: bool = False,
+                   settled: Any = None) -> dict[str, Any]:
     """IK (run_ik, padded around the stance) -> 6 Hz kinematics of the first stance of
     ``side_body`` (vertical ground force > 20 N), every ``step``-th frame (or ``n_frames``
     spread over the stance) -> loads -> inverse dynamics. ``single_support``: ``n_frames``
-    evenly from contralateral toe-off to heel strike instead (chapter 4's time points)."""
+    evenly from contralateral toe-off to heel strike instead (chapter 4's time points).
+    ``settled`` (a SettledTable): the IK of so-etibia instead, for a knee whose secondary
+    coordinates the markers cannot decide (DM): the knee in "settled" mode on that table,
+    the lower-limb marker weights, zeros read as missing markers."""
     from dataclasses import replace
 
     from readysim_mj.ik.solve import run_ik
@@ -364,7 +368,7 @@ def _stance_inputs(pkg: Any, trc: Path, xml: Path, side_body: str, n_frames: int
     for p in (trc, xml):
         if not p.is_file():
             raise DataMissingError(f"the deformable SO check needs {p}")
-    trial = read_trc(trc)
+    trial = read_trc(trc, zero_as_missing=settled is not None)
     bodies = [pkg.model.body(i).name for i in range(pkg.model.nbody)]
     t_all = np.asarray(trial.time, float)
     ld = read_loads(xml, t_all, bodies, threshold_n=STANCE_THRESHOLD_N)
@@ -377,7 +381,14 @@ def _stance_inputs(pkg: Any, trc: Path, xml: Path, side_body: str, n_frames: int
     seg = on[: brk[0] + 1] if brk.size else on
     t0, t1 = float(t_all[seg[0]]), float(t_all[seg[-1]])
     events = _contralateral_events(ld, t_all, side_body, (t0, t1))
-    ik = run_ik(pkg, trial, time_range=(t0 - pad_s, t1 + pad_s))
+    if settled is None:
+        ik = run_ik(pkg, trial, time_range=(t0 - pad_s, t1 + pad_s))
+    else:
+        from readysim_mj.ik.accuracy import gait_marker_weights
+        from readysim_mj.ik.knee_modes import run_knee_ik
+
+        ik = run_knee_ik(pkg, trial, "settled", settled=settled, weights=gait_marker_weights(pkg, trial),
+                         time_range=(t0 - pad_s, t1 + pad_s))
     tab = Table(columns=["time", *ik.coordinates], data=np.column_stack([ik.time, ik.q]),
                 header={"name": "IK"}, in_degrees=False)
     if single_support:
@@ -665,23 +676,29 @@ def _deformable_bench(ctx: CheckContext) -> dict[str, Any]:
     from dataclasses import replace
 
     from readysim_mj.so import SOSettings
+    from readysim_mj.so import etibia as et
     from readysim_mj.so.deformable import deformable_frames
-    from readysim_mj.so.etibia import DEFORMABLE_MIN_ACTIVATION
 
     pkg = _converted(ctx, DM_DIR, "DM")
     root = ctx.require_data() / DM_DIR
     n = 4 if ctx.quick else 8
+    # so-etibia's frames: its settled-knee IK (DM's markers cannot place the knee's secondary
+    # coordinates: free, they put knee_add at -22 deg and knee_rot at 46 deg, and no frame's
+    # equilibrium converged from there), its reserves and activation floor
+    su = et.setup(ctx.require_data(), cache_dir=Path(ctx.options.get("work_dir", Path(tempfile.gettempdir())
+                                                                      / "readysim_so_checks")),
+                  package=pkg)
     inp = _stance_inputs(pkg, root / f"{DM_TRIAL}_new.trc", root / f"{DM_TRIAL}_external_loads.xml",
-                         "calcn_r", n, 1)
+                         "calcn_r", n, 1, settled=su.table)
     kin, idr = inp["kin"], inp["id"]
-    # the implant knee's activation floor, as so-etibia's deformable mode (its dome patella)
-    st = SOSettings(mode="deformable", min_activation=DEFORMABLE_MIN_ACTIVATION)
+    reserves = et.setup_reserves(su)
+    st = SOSettings(mode="deformable", min_activation=et.DEFORMABLE_MIN_ACTIVATION)
     chunk = max(1, (kin.n + 1) // 2)
     t0 = time.perf_counter()
-    run_s, _ = deformable_frames(pkg, kin, idr, None, st, chunk=chunk)
+    run_s, _ = deformable_frames(pkg, kin, idr, reserves, st, chunk=chunk)
     serial_wall = time.perf_counter() - t0
     t0 = time.perf_counter()
-    run_p, _ = deformable_frames(pkg, kin, idr, None, replace(st, executor="process", workers=2),
+    run_p, _ = deformable_frames(pkg, kin, idr, reserves, replace(st, executor="process", workers=2),
                                  chunk=chunk)
     pool_wall = time.perf_counter() - t0
     ms = 1e3 * run_s.stack("solve_s").astype(float)

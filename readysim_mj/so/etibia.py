@@ -332,6 +332,13 @@ def _reserves(pkg: Any, coordinates: Sequence[str], crossed: set[str]):
     return tuple(out)
 
 
+def setup_reserves(su: Setup, package: Any = None) -> tuple:
+    """so-etibia's reserves on ``package`` (default: the setup's full model): weak (1 N m)
+    reserves on the coordinates the muscles cross, free residuals on the others."""
+    on = su.package if package is None else package
+    return _reserves(on, [c["name"] for c in on.meta["coordinates"]], set(su.crossed))
+
+
 def _crossed(pkg: Any, variant: Any) -> set[str]:
     """Variant coordinates with a muscle moment arm at the default pose."""
     import mujoco
@@ -511,11 +518,10 @@ def predict(su: Setup, inp: TrialInputs, *, knee_strength: float = 1.0, so_setti
     on = inp.package
     if knee_strength != 1.0:
         on = scale_strength(on, knee_muscles(su.package), knee_strength)
-    names = [c["name"] for c in on.meta["coordinates"]]
     kin, (t0, t1) = inp.kin, inp.cycle
     extra: dict[str, Any] = {"knee_strength": knee_strength}
     if inp.mode == "rigid":
-        som = so_model(on, _reserves(on, names, set(su.crossed)), settings)
+        som = so_model(on, setup_reserves(su, on), settings)
         so = static_optimization(som, kin, inp.id_result)
         krm = knee_reaction_model(su.package, som.muscle_names, som.idm.coordinates)
         rx = knee_reaction(krm, som.idm, kin, inp.loads, so.muscle_force, inp.body_weight_n,
@@ -526,8 +532,7 @@ def predict(su: Setup, inp: TrialInputs, *, knee_strength: float = 1.0, so_setti
     else:
         floor = {} if so_settings is not None else {"min_activation": DEFORMABLE_MIN_ACTIVATION}
         settings = dataclasses.replace(settings, mode="deformable", **floor)
-        so = static_optimization(on, kin, inp.id_result, _reserves(on, names, set(su.crossed)),
-                                 settings)
+        so = static_optimization(on, kin, inp.id_result, setup_reserves(su, on), settings)
         missing = [k for k in ("tf_total_n", "tf_medial_n", "tf_lateral_n")
                    if getattr(so, k, None) is None]
         if missing:
