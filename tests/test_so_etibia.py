@@ -54,6 +54,20 @@ def test_compartment_split_lever_rule() -> None:
     assert compartment_split(-400 * y + [30, 0, 50], m, np.zeros(3), y, cm, cl) == pytest.approx((400, 100, 300))
 
 
+def test_compartment_split_lifts_off_a_condyle_in_tension() -> None:
+    y = np.array([0.0, 1.0, 0.0])
+    cm, cl = np.array([0.0, 0.0, -ZC]), np.array([0.0, 0.0, ZC])
+    # a compression lateral of the lateral point: the lever rule puts the medial side in tension
+    p = np.array([0.0, 0.0, 2 * ZC])
+    assert compartment_split(-400 * y, np.zeros(3), p, y, cm, cl, lift_off=False) == \
+        pytest.approx((400, -200, 600))
+    # contact pushes only: the medial condyle lifts off and the lateral one takes it all
+    assert compartment_split(-400 * y, np.zeros(3), p, y, cm, cl) == pytest.approx((400, 0, 400))
+    assert compartment_split(-400 * y, np.zeros(3), -p, y, cm, cl) == pytest.approx((400, 400, 0))
+    # no compression at all: nothing to lift off, the signed values stay
+    assert compartment_split(400 * y, np.zeros(3), p, y, cm, cl) == pytest.approx((-400, 200, -600))
+
+
 def test_compartment_split_rejects_coincident_points() -> None:
     y = np.array([0.0, 1.0, 0.0])
     with pytest.raises(ReadySimError, match="condyles"):

@@ -315,7 +315,8 @@ def bench_so(ctx: CheckContext) -> CheckResult:
             "pool_identical_to_serial": bool(d["same"]),
             "deformable_serial_wall_s": d["serial_wall"], "deformable_pool_wall_s": d["pool_wall"],
         })
-        notes.append("deformable: DM og3 right-stance frames (120 Hz, consecutive), per-frame wall "
+        notes.append("deformable: frames spread evenly over DM og3's right stance (so-etibia's "
+                     "settled-knee IK, reserves and activation floor), per-frame wall "
                      "and CPU time of solve_frame_deformable; pool speedup = serial / 2-process "
                      "wall over the same frames in 2 chunks (includes each worker loading the "
                      "package); ratio vs OpenSim compares with OpenSim's rigid SO per frame on "

@@ -29,8 +29,11 @@ a = (C_m - C_l) x y / d, N = -f . y (compression, positive),
 
     m_O = m + (P - O) x f,    F_m = N / 2 - (m_O . a) / d,    F_l = N - F_m.
 
-Shear is taken to act at O (no frontal moment). Every force is in N; ``*_bw`` divides by body
-weight.
+Contact is compressive only: where the lever rule would put one compartment in tension, that
+condyle lifts off and the whole compression N goes to the other (``KneeReaction.lift_off``);
+the frontal moment the pair cannot take then is the collateral ligaments' (stretched by the
+marker-given adduction; the rigid knee does not move to engage them). Shear is taken to act at
+O (no frontal moment). Every force is in N; ``*_bw`` divides by body weight.
 """
 
 from __future__ import annotations
@@ -87,7 +90,8 @@ class KneeReaction:
     """Per frame (n,): total, medial, lateral compressive contact force (N); force (n, 3) and
     moment (n, 3) of the contact on the tibia at the midpoint O (world, N and N m);
     pt_force (n,) the patellar tendon force (N); body_weight_n; spacing (n,) m, the distance d
-    between the contact points across the tibial axis; point (n, 3) m, O in the world."""
+    between the contact points across the tibial axis; point (n, 3) m, O in the world;
+    lift_off (n,) bool: frames where one condyle lifts off (its lever-rule force was tensile)."""
 
     time: np.ndarray
     total: np.ndarray
@@ -99,6 +103,7 @@ class KneeReaction:
     body_weight_n: float
     spacing: np.ndarray | None = None
     point: np.ndarray | None = None
+    lift_off: np.ndarray | None = None
 
     @property
     def total_bw(self) -> np.ndarray:
@@ -117,12 +122,15 @@ class KneeReaction:
 
 
 def compartment_split(force: np.ndarray, moment: np.ndarray, point: np.ndarray, axis: np.ndarray,
-                      medial: np.ndarray, lateral: np.ndarray) -> tuple[float, float, float]:
+                      medial: np.ndarray, lateral: np.ndarray,
+                      lift_off: bool = True) -> tuple[float, float, float]:
     """(total, medial, lateral) compressive force [N] of a contact load on the tibia.
 
     force (3,) N and moment (3,) N m act on the tibia at ``point`` (3,) m; ``axis`` the tibia's
     long axis (pointing to the femur); ``medial``/``lateral`` the two contact points, all in one
-    frame. See the module docstring for the formulas."""
+    frame. See the module docstring for the formulas. ``lift_off``: a compartment the lever
+    rule puts in tension carries 0 and the other the whole compression (with a positive
+    total); False: the lever rule's signed values."""
     f, m, p = (np.asarray(v, float).reshape(3) for v in (force, moment, point))
     y = np.asarray(axis, float).reshape(3)
     ny = np.linalg.norm(y)
@@ -140,6 +148,8 @@ def compartment_split(force: np.ndarray, moment: np.ndarray, point: np.ndarray, 
     m_o = m + np.cross(p - o, f)
     total = -float(f @ y)
     med = 0.5 * total - float(m_o @ a) / d
+    if lift_off and total > 0:
+        med = min(max(med, 0.0), total)
     return total, med, total - med
 
 
@@ -324,6 +334,7 @@ def knee_reaction(krm: KneeReactionModel, idm: Any, kin: Any, loads: Any, muscle
     cm, cl, ax = (np.array(v) for v in (krm.medial_point, krm.lateral_point, krm.axis))
     out = {key: np.zeros(n) for key in ("total", "medial", "lateral", "pt", "spacing")}
     fo, mo, po = np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3))
+    lifted = np.zeros(n, bool)
     jacp, jacr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
     for i in range(n):
         d.qpos[:], d.qvel[:], d.qacc[:] = qpos[i], qvel[i], qacc[i]
@@ -357,10 +368,11 @@ def knee_reaction(krm: KneeReactionModel, idm: Any, kin: Any, loads: Any, muscle
         mujoco.mj_jac(m, d, jacp, jacr, o, krm.tibia_body)
         f, mom = spatial_load_from_generalized(jacp[:, k], jacr[:, k], q_c)
         tot, med, lat = compartment_split(f, mom, o, R @ ax, wm, wl)
+        lifted[i] = tot > 0 and (med == 0.0 or lat == 0.0)
         out["total"][i], out["medial"][i], out["lateral"][i], out["pt"][i] = tot, med, lat, f_pt
         out["spacing"][i] = float(np.linalg.norm(np.cross(wm - wl, R @ ax)))
         fo[i], mo[i], po[i] = f, mom, o
     return KneeReaction(time=np.asarray(kin.time, float).copy(), total=out["total"],
                         medial=out["medial"], lateral=out["lateral"], force=fo, moment=mo,
                         pt_force=out["pt"], body_weight_n=float(body_weight_n),
-                        spacing=out["spacing"], point=po)
+                        spacing=out["spacing"], point=po, lift_off=lifted)
