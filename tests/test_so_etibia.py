@@ -282,3 +282,29 @@ def test_quick_check_reports_every_metric(shared_data: Path) -> None:
     assert 0.1 < m["baseline_grf_fit_total_rmse_bw"] < 0.6
     assert 0.0 < m["total_rmse_bw"] < 1.5
     assert set(doc["thresholds"]) == {"total_rmse_bw_og56", "medial_rmse_bw_og56"}
+
+
+@pytest.mark.slow
+def test_bench_frames_take_the_settled_knee(shared_data: Path, tmp_path: Path) -> None:
+    """bench so's DM frames come from so-etibia's settled-knee IK: a knee, not markers pulling
+    the secondary coordinates apart (free, they put knee_add near -22 deg, knee_rot near 46 deg)."""
+    from readysim_mj.checks.so_checks import DM_TRIAL, _stance_inputs
+    from readysim_mj.mjcf.build import ConvertOptions, convert_osim
+    from readysim_mj.so import etibia
+
+    root = shared_data / "grand_challenge_DM"
+    pkg = convert_osim(root / "DM.osim", tmp_path / "DM",
+                       ConvertOptions(cache_dir=tmp_path / "cache", visual_meshes=False))
+    su = etibia.setup(shared_data, cache_dir=tmp_path, package=pkg)
+    inp = _stance_inputs(pkg, root / f"{DM_TRIAL}_new.trc", root / f"{DM_TRIAL}_external_loads.xml",
+                         "calcn_r", 3, 1, settled=su.table)
+    names = [c["name"] for c in pkg.meta["coordinates"]]
+    q = inp["kin"].q
+    assert inp["kin"].n == 3
+    for c, lim in (("knee_add_r", 0.2), ("knee_rot_r", 0.3), ("knee_tx_r", 0.02), ("knee_ty_r", 0.02),
+                   ("knee_tz_r", 0.02)):
+        assert np.all(np.abs(q[:, names.index(c)]) < lim), (c, q[:, names.index(c)])
+    # the reserves so-etibia gives its SO: weak on what the muscles cross, free elsewhere
+    res = {r.name: r for r in etibia.setup_reserves(su)}
+    assert res["knee_flex_r_reserve"].optimal_force == 1.0
+    assert res["pelvis_tx_residual"].optimal_force == etibia.FREE_RESERVE_NM
