@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from readysim_mj.checks.registry import CheckContext, CheckResult, register
-from readysim_mj.errors import DataMissingError, ReadySimError
+from readysim_mj.errors import DataMissingError, ModelError, ReadySimError
 
 TRIAL_DIR = "opensim_gait10dof18musc"
 MODEL = "subject01.osim"
@@ -310,6 +310,8 @@ def bench_so(ctx: CheckContext) -> CheckResult:
             "deformable_p95_ms": float(np.percentile(d["ms"], 95)),
             "deformable_cpu_median_ms": float(np.median(d["cpu_ms"])),
             "deformable_converged_fraction": d["converged"],
+            "rigid_dm_median_ms": float(np.median(d["rigid_ms"])),
+            "rigid_dm_p95_ms": float(np.percentile(d["rigid_ms"], 95)),
             "ratio_deformable_vs_opensim": os_ms / dmed,
             "pool_speedup_2_workers": d["serial_wall"] / d["pool_wall"],
             "pool_identical_to_serial": bool(d["same"]),
@@ -317,7 +319,8 @@ def bench_so(ctx: CheckContext) -> CheckResult:
         })
         notes.append("deformable: frames spread evenly over DM og3's right stance (so-etibia's "
                      "settled-knee IK, reserves and activation floor), per-frame wall "
-                     "and CPU time of solve_frame_deformable; pool speedup = serial / 2-process "
+                     "and CPU time of solve_frame_deformable; rigid_dm_*: so-etibia's rigid SO "
+                     "(its rigid-knee variant) on the same frames; pool speedup = serial / 2-process "
                      "wall over the same frames in 2 chunks (includes each worker loading the "
                      "package); ratio vs OpenSim compares with OpenSim's rigid SO per frame on "
                      "gait10dof18musc")
@@ -692,6 +695,7 @@ def _deformable_bench(ctx: CheckContext) -> dict[str, Any]:
     inp = _stance_inputs(pkg, root / f"{DM_TRIAL}_new.trc", root / f"{DM_TRIAL}_external_loads.xml",
                          "calcn_r", n, 1, settled=su.table)
     kin, idr = inp["kin"], inp["id"]
+    rigid_ms = _rigid_dm_ms(su, kin, inp["loads"])
     reserves = et.setup_reserves(su)
     st = SOSettings(mode="deformable", min_activation=et.DEFORMABLE_MIN_ACTIVATION)
     chunk = max(1, (kin.n + 1) // 2)
@@ -707,5 +711,25 @@ def _deformable_bench(ctx: CheckContext) -> dict[str, Any]:
     same = all(np.array_equal(run_s.stack(k), run_p.stack(k), equal_nan=True)
                for k in ("activation", "secondary", "tf_total_n"))
     return {"frames": kin.n, "ms": ms, "cpu_ms": cpu, "serial_wall": serial_wall,
-            "pool_wall": pool_wall, "same": same,
+            "pool_wall": pool_wall, "same": same, "rigid_ms": rigid_ms,
             "converged": float(np.mean(run_s.stack("converged").astype(bool)))}
+
+
+def _rigid_dm_ms(su: Any, kin: Any, loads: Any) -> np.ndarray:
+    """Per-frame time (ms) of so-etibia's rigid SO (its rigid-knee variant, reserves and cost)
+    on the deformable bench's DM frames: the coordinates the variant keeps, ID on it, SO."""
+    from dataclasses import replace
+
+    from readysim_mj.so import SOSettings, id_model, inverse_dynamics, so_model, static_optimization
+    from readysim_mj.so import etibia as et
+
+    names = [c["name"] for c in su.variant.meta["coordinates"]]
+    missing = [c for c in names if c not in kin.coordinates]
+    if missing:
+        raise ModelError(f"the DM frames lack the rigid variant's coordinates {missing}")
+    cols = [kin.coordinates.index(c) for c in names]
+    kv = replace(kin, coordinates=tuple(names), q=kin.q[:, cols], qdot=kin.qdot[:, cols],
+                 qddot=kin.qddot[:, cols])
+    som = so_model(su.variant, et.setup_reserves(su, su.variant), SOSettings(cost="stress", exponent=2.0))
+    so = static_optimization(som, kv, inverse_dynamics(id_model(su.variant), kv, loads))
+    return 1e3 * np.asarray(so.frame_time_s, float)
