@@ -288,7 +288,7 @@ def test_quick_check_reports_every_metric(shared_data: Path) -> None:
 def test_bench_frames_take_the_settled_knee(shared_data: Path, tmp_path: Path) -> None:
     """bench so's DM frames come from so-etibia's settled-knee IK: a knee, not markers pulling
     the secondary coordinates apart (free, they put knee_add near -22 deg, knee_rot near 46 deg)."""
-    from readysim_mj.checks.so_checks import DM_TRIAL, _stance_inputs
+    from readysim_mj.checks.so_checks import DM_TRIAL, _rigid_dm_ms, _stance_inputs
     from readysim_mj.mjcf.build import ConvertOptions, convert_osim
     from readysim_mj.so import etibia
 
@@ -304,6 +304,9 @@ def test_bench_frames_take_the_settled_knee(shared_data: Path, tmp_path: Path) -
     for c, lim in (("knee_add_r", 0.2), ("knee_rot_r", 0.3), ("knee_tx_r", 0.02), ("knee_ty_r", 0.02),
                    ("knee_tz_r", 0.02)):
         assert np.all(np.abs(q[:, names.index(c)]) < lim), (c, q[:, names.index(c)])
+    # so-etibia's rigid SO on the same frames (the bench's rigid_dm_* times)
+    ms = _rigid_dm_ms(su, inp["kin"], inp["loads"])
+    assert ms.shape == (3,) and np.all(np.isfinite(ms) & (ms > 0))
     # the reserves so-etibia gives its SO: weak on what the muscles cross, free elsewhere
     res = {r.name: r for r in etibia.setup_reserves(su)}
     assert res["knee_flex_r_reserve"].optimal_force == 1.0
