@@ -30,10 +30,11 @@ a = (C_m - C_l) x y / d, N = -f . y (compression, positive),
     m_O = m + (P - O) x f,    F_m = N / 2 - (m_O . a) / d,    F_l = N - F_m.
 
 Contact is compressive only: where the lever rule would put one compartment in tension, that
-condyle lifts off and the whole compression N goes to the other (``KneeReaction.lift_off``);
-the frontal moment the pair cannot take then is the collateral ligaments' (stretched by the
-marker-given adduction; the rigid knee does not move to engage them). Shear is taken to act at
-O (no frontal moment). Every force is in N; ``*_bw`` divides by body weight.
+condyle lifts off and the whole compression N goes to the other (``KneeReaction.lift_off``).
+The frontal moment left over is then unbalanced here: a real knee would turn in adduction
+until its collateral ligaments took it, which a rigid knee whose adduction comes from the
+markers cannot. Shear is taken to act at O (no frontal moment). Every force is in N; ``*_bw``
+divides by body weight.
 """
 
 from __future__ import annotations
