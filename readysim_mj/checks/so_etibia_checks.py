@@ -93,6 +93,8 @@ def _trial_rows(trials: list[Any], mode: str) -> list[dict[str, Any]]:
         row: dict[str, Any] = {"mode": mode, "trial": t.name, "frames": t.frames,
                                "cycle_s": t.cycle[1] - t.cycle[0],
                                "converged": t.converged_fraction, "cpu_s": t.seconds}
+        if "lift_off_fraction" in t.extra:
+            row["lift_off_fraction"] = t.extra["lift_off_fraction"]
         for part in PARTS:
             fm = force_metrics(t.predicted_bw[part], t.measured_bw[part])
             row[f"{part}_rmse_bw"] = fm["rmse"]
@@ -254,7 +256,8 @@ def validate_so_etibia(ctx: CheckContext) -> CheckResult:
         "coordinates quadratic functions of flexion (passive equilibrium under gravity), 6 Hz filter, SO (stress, p = 2), joint reaction along the tibial "
         "axis = ID load across the knee - muscles crossing it - patellar tendon (carrying the "
         "quadriceps' extension moment); medial/lateral by moment balance about the femoral "
-        "condyles' most distal points (Winby 2009)",
+        "condyles' most distal points (Winby 2009), compressive only (a condyle the balance "
+        "puts in tension lifts off: lift_off_fraction of the frames per trial)",
         *ANCHORS,
     ]
     return CheckResult(metrics=metrics, thresholds=thresholds, notes=notes, tables=tables)

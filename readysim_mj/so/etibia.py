@@ -529,6 +529,7 @@ def predict(su: Setup, inp: TrialInputs, *, knee_strength: float = 1.0, so_setti
         pred_t = {"total": rx.total, "medial": rx.medial, "lateral": rx.lateral}
         extra["pt_force_n"] = normalise(kin.time, rx.pt_force, t0, t1)
         extra["condyle_spacing_m"] = normalise(kin.time, rx.spacing, t0, t1)
+        extra["lift_off_fraction"] = float(np.mean(rx.lift_off)) if rx.lift_off is not None else 0.0
     else:
         floor = {} if so_settings is not None else {"min_activation": DEFORMABLE_MIN_ACTIVATION}
         settings = dataclasses.replace(settings, mode="deformable", **floor)
