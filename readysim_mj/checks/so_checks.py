@@ -336,6 +336,11 @@ DM_TRIAL = "motion_analysis/DM_ngait_og3"
 STANCE_THRESHOLD_N = 20.0
 
 
+def _work_dir(ctx: CheckContext) -> Path:
+    """Where the checks keep converted packages and tables (option work_dir)."""
+    return Path(ctx.options.get("work_dir", Path(tempfile.gettempdir()) / "readysim_so_checks"))
+
+
 def _converted(ctx: CheckContext, folder: str, model: str) -> Any:
     """The converted package (--option package=DIR, else converted under work_dir and reused
     while what made it is unchanged: checks.packages)."""
@@ -348,7 +353,7 @@ def _converted(ctx: CheckContext, folder: str, model: str) -> Any:
     src = ctx.require_data() / folder / f"{model}.osim"
     if not src.is_file():
         raise DataMissingError(f"the deformable SO check needs {src}")
-    out = Path(ctx.options.get("work_dir", Path(tempfile.gettempdir()) / "readysim_so_checks")) / model
+    out = _work_dir(ctx) / model
     return check_package(ctx, src, out)
 
 
@@ -689,9 +694,7 @@ def _deformable_bench(ctx: CheckContext) -> dict[str, Any]:
     # so-etibia's frames: its settled-knee IK (DM's markers cannot place the knee's secondary
     # coordinates: free, they put knee_add at -22 deg and knee_rot at 46 deg, and no frame's
     # equilibrium converged from there), its reserves and activation floor
-    su = et.setup(ctx.require_data(), cache_dir=Path(ctx.options.get("work_dir", Path(tempfile.gettempdir())
-                                                                      / "readysim_so_checks")),
-                  package=pkg)
+    su = et.setup(ctx.require_data(), cache_dir=_work_dir(ctx), package=pkg)
     inp = _stance_inputs(pkg, root / f"{DM_TRIAL}_new.trc", root / f"{DM_TRIAL}_external_loads.xml",
                          "calcn_r", n, 1, settled=su.table)
     kin, idr = inp["kin"], inp["id"]
@@ -730,6 +733,6 @@ def _rigid_dm_ms(su: Any, kin: Any, loads: Any) -> np.ndarray:
     cols = [kin.coordinates.index(c) for c in names]
     kv = replace(kin, coordinates=tuple(names), q=kin.q[:, cols], qdot=kin.qdot[:, cols],
                  qddot=kin.qddot[:, cols])
-    som = so_model(su.variant, et.setup_reserves(su, su.variant), SOSettings(cost="stress", exponent=2.0))
+    som = so_model(su.variant, et.setup_reserves(su, su.variant), SOSettings(**et.SO_COST))
     so = static_optimization(som, kv, inverse_dynamics(id_model(su.variant), kv, loads))
     return 1e3 * np.asarray(so.frame_time_s, float)

@@ -138,6 +138,7 @@ def validate_so_etibia(ctx: CheckContext) -> CheckResult:
     from readysim_mj.so import SOSettings
     from readysim_mj.so.etibia import (
         DEFORMABLE_MIN_ACTIVATION,
+        SO_COST,
         STRENGTH_FACTORS,
         TRIALS,
         calibrate_knee_strength,
@@ -180,7 +181,7 @@ def validate_so_etibia(ctx: CheckContext) -> CheckResult:
         o = ctx.options
         nfr = None if "deformable_step" in o else int(o.get("deformable_frames", 3 if ctx.quick else 6))
         dstep = int(o.get("deformable_step", DEFORMABLE_STEP))
-        dset = SOSettings(cost="stress", exponent=2.0, min_activation=DEFORMABLE_MIN_ACTIVATION,
+        dset = SOSettings(**SO_COST, min_activation=DEFORMABLE_MIN_ACTIVATION,
                           executor=str(o.get("executor", "serial")),
                           workers=int(o["workers"]) if "workers" in o else None,
                           chunk=int(o["chunk"]) if "chunk" in o else None)

@@ -91,6 +91,7 @@ STRENGTH_FACTORS = (0.75, 1.0, 1.5, 2.0)
 # others out of their CPU budget) at the same TF force within 7 % (383/914/177/377 N; activation
 # cost, a 40 s CPU budget per stage)
 DEFORMABLE_MIN_ACTIVATION = 0.01
+SO_COST = {"cost": "stress", "exponent": 2.0}  # the SO's cost, both modes: sum (F / PCSA)^2
 FREE_KNEE: tuple[str, ...] = ("knee_add_r",)
 PARTS = ("total", "medial", "lateral")
 
@@ -514,7 +515,7 @@ def predict(su: Setup, inp: TrialInputs, *, knee_strength: float = 1.0, so_setti
     from readysim_mj.so.reaction import knee_reaction, knee_reaction_model
 
     c0 = _time.process_time()
-    settings = so_settings or SOSettings(cost="stress", exponent=2.0)
+    settings = so_settings or SOSettings(**SO_COST)
     on = inp.package
     if knee_strength != 1.0:
         on = scale_strength(on, knee_muscles(su.package), knee_strength)
@@ -529,7 +530,7 @@ def predict(su: Setup, inp: TrialInputs, *, knee_strength: float = 1.0, so_setti
         pred_t = {"total": rx.total, "medial": rx.medial, "lateral": rx.lateral}
         extra["pt_force_n"] = normalise(kin.time, rx.pt_force, t0, t1)
         extra["condyle_spacing_m"] = normalise(kin.time, rx.spacing, t0, t1)
-        extra["lift_off_fraction"] = float(np.mean(rx.lift_off)) if rx.lift_off is not None else 0.0
+        extra["lift_off_fraction"] = float(np.mean(rx.lift_off))
     else:
         floor = {} if so_settings is not None else {"min_activation": DEFORMABLE_MIN_ACTIVATION}
         settings = dataclasses.replace(settings, mode="deformable", **floor)
