@@ -378,23 +378,50 @@ def test_reserve_lean_counts_muscle_crossed_coordinates_only() -> None:
     assert _reserve_lean(S, x, 2, np.array([0, 2])) == 0.0
 
 
-def test_frame_cpu_budget_stops_a_frame_and_says_so() -> None:
-    """A zero CPU budget stops the alternation after its first linearisation; the frame is
-    flagged (never reported converged unless that one linearisation converged) with the reason."""
+def test_frame_work_budget_stops_a_frame_and_says_so() -> None:
+    """A zero work budget stops the alternation after its first linearisation; the frame is
+    flagged (never reported converged unless that one linearisation converged) with the reason.
+    A budget counted in model evaluations cuts a frame at the same iterate every time."""
     from dataclasses import replace
+
+    from readysim_mj import work
 
     pkg = _slider_pendulum()
     kin = _kin(2)
     idr = inverse_dynamics(pkg, kin)
     full = deformable_model(pkg, None, SOSettings(mode="deformable"))
+    w0 = work.now()
     a = solve_frame_deformable(full, kin.q[1], kin.qdot[1], idr.generalized_forces[1])
-    dm = deformable_model(pkg, None, SOSettings(mode="deformable", frame_cpu_limit_s=0.0))
+    assert int(a["evaluations"]) == work.now() - w0 > 0
+    dm = deformable_model(pkg, None, SOSettings(mode="deformable", frame_work_limit=0))
     b = solve_frame_deformable(dm, kin.q[1], kin.qdot[1], idr.generalized_forces[1])
     assert int(b["iterations"]) <= 1
     if int(a["iterations"]) > 1:
         assert not bool(b["converged"])
-        assert "time budget" in str(b["status"]) or str(b["status"]).startswith("equilibrium met")
-    assert replace(SOSettings(), frame_cpu_limit_s=None).frame_cpu_limit_s is None
+        assert "work budget" in str(b["status"]) or str(b["status"]).startswith("equilibrium met")
+    half = deformable_model(pkg, None, SOSettings(mode="deformable",
+                                                  frame_work_limit=int(a["evaluations"]) // 2))
+    c1, c2 = (solve_frame_deformable(half, kin.q[1], kin.qdot[1], idr.generalized_forces[1])
+              for _ in range(2))
+    for k in ("activation", "secondary", "iterations", "evaluations", "status"):
+        assert np.array_equal(c1[k], c2[k]), k
+    assert replace(SOSettings(), frame_work_limit=None).frame_work_limit is None
+
+
+def test_saved_settings_of_the_cpu_budget_still_load() -> None:
+    """A result saved with the retired CPU budget (frame_cpu_limit_s) loads; a key no version
+    had is a FormatError that names the file."""
+    from dataclasses import asdict
+
+    from readysim_mj.errors import FormatError
+
+    old = {**asdict(SOSettings(mode="deformable")), "frame_cpu_limit_s": 75.0}
+    old.pop("frame_work_limit")
+    st = SOSettings.from_saved(old, "run/so.npz")
+    assert st.mode == "deformable" and st.frame_work_limit == SOSettings().frame_work_limit
+    with pytest.raises(FormatError, match="frame_cpu_limt_s") as e:
+        SOSettings.from_saved({**old, "frame_cpu_limt_s": 1.0}, "run/so.npz")
+    assert "run/so.npz" in str(e.value)
 
 
 def test_two_starts_keeps_the_better_result(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -445,7 +472,7 @@ def test_backward_passes_retry_unconverged_frames_from_their_successor() -> None
 
     def res(ok: bool, cost: float, tag: float) -> dict:
         return {"converged": np.bool_(ok), "cost": np.float64(cost), "status": np.array(
-                "converged" if ok else "time budget"), "secondary": np.array([tag]),
+                "converged" if ok else "work budget"), "secondary": np.array([tag]),
                 "activation": np.array([tag]), "reserve_control": np.zeros(1),
                 "muscle_force": np.zeros(1)}
 
@@ -490,7 +517,7 @@ def test_deformable_frames_backward_pass_checkpoints_and_resumes(tmp_path: Path,
     def cold_fails(dm, q, qdot, tau, warm=None, data=None, **kw):  # type: ignore[no-untyped-def]
         r = dict(real(dm, q, qdot, tau, warm, data, **kw))
         if warm is None and q[0] > 0.4:  # frame 2 (theta 0.45) from cold: flagged unconverged
-            r["converged"], r["status"] = np.bool_(False), np.array("time budget (test)")
+            r["converged"], r["status"] = np.bool_(False), np.array("work budget (test)")
         return r
 
     monkeypatch.setattr(deformable, "solve_frame_deformable", cold_fails)
@@ -524,7 +551,7 @@ def test_restart_pass_chains_each_unconverged_run_from_a_cold_predecessor() -> N
 
     def res(ok: bool, cost: float) -> dict:
         return {"converged": np.bool_(ok), "cost": np.float64(cost),
-                "status": np.array("converged" if ok else "time budget")}
+                "status": np.array("converged" if ok else "work budget")}
 
     frames = [{"q": np.array([float(i)])} for i in range(8)]
     pattern = [False, True, False, False, True, True, False, False]
@@ -571,7 +598,7 @@ def test_deformable_frames_restart_pass_checkpoints_and_resumes(tmp_path: Path,
         r = dict(real(dm, q, qdot, tau, warm, data, **kw))
         r["cold_chain"] = np.bool_(warm is None)  # this frame started cold
         if q[0] > 0.4 and not (warm is not None and bool(warm.get("cold_chain", False))):
-            r["converged"], r["status"] = np.bool_(False), np.array("time budget (test)")
+            r["converged"], r["status"] = np.bool_(False), np.array("work budget (test)")
         return r
 
     monkeypatch.setattr(deformable, "solve_frame_deformable", basin)

@@ -309,6 +309,7 @@ def bench_so(ctx: CheckContext) -> CheckResult:
             "deformable_frames": d["frames"], "deformable_median_ms": dmed,
             "deformable_p95_ms": float(np.percentile(d["ms"], 95)),
             "deformable_cpu_median_ms": float(np.median(d["cpu_ms"])),
+            "deformable_evaluations_median": float(np.median(d["evaluations"])),
             "deformable_converged_fraction": d["converged"],
             "rigid_dm_median_ms": float(np.median(d["rigid_ms"])),
             "rigid_dm_p95_ms": float(np.percentile(d["rigid_ms"], 95)),
@@ -319,7 +320,8 @@ def bench_so(ctx: CheckContext) -> CheckResult:
         })
         notes.append("deformable: frames spread evenly over DM og3's right stance (so-etibia's "
                      "settled-knee IK, reserves and activation floor), per-frame wall "
-                     "and CPU time of solve_frame_deformable; rigid_dm_*: so-etibia's rigid SO "
+                     "and CPU time of solve_frame_deformable (deformable_evaluations_median: its model "
+                     "evaluations, the unit of SOSettings.frame_work_limit); rigid_dm_*: so-etibia's rigid SO "
                      "(its rigid-knee variant) on the same frames; pool speedup = serial / 2-process "
                      "wall over the same frames in 2 chunks (includes each worker loading the "
                      "package); ratio vs OpenSim compares with OpenSim's rigid SO per frame on "
@@ -557,7 +559,7 @@ def _gait_metrics(so: Any, stance: tuple[float, float], events: dict[str, float 
 def validate_so_healthy(ctx: CheckContext) -> CheckResult:
     """Deformable-knee static optimization over the right stance of lenhart2015 overground_17:
     IK (run_ik), 6 Hz kinematics, inverse dynamics with the force plates, deformable SO.
-    Options: executor, workers, chunk, frame_cpu_limit_s, step (marker frames per SO frame),
+    Options: executor, workers, chunk, frame_work_limit (model evaluations), step (marker frames per SO frame),
     out_dir (the result's STO/CSV/JSON), checkpoints=DIR (the per-frame checkpoints, so a
     killed validation continues with resume=1), work_dir (the converted package).
     protocol=ch4: the dissertation's chapter 4 protocol instead (4.3.3): CH4_TIME_POINTS time
@@ -578,7 +580,7 @@ def validate_so_healthy(ctx: CheckContext) -> CheckResult:
     inp = _stance_inputs(pkg, root / f"{LENHART_TRIAL}.trc", root / f"{LENHART_TRIAL}_ext_loads.xml",
                          "calcn_r", n_pts, step, single_support=ch4)
     cost = {"cost": "stress", "exponent": 3.0} if ch4 else {}
-    budget = ctx.options.get("frame_cpu_limit_s")
+    budget = ctx.options.get("frame_work_limit")
     # the chain length (frames per warm-started chain, the parallel unit): the package default
     # (32) by default. Two chains of 17 would keep a 2-worker pool busy, but measured with
     # the cold start at 1.605 s the second chain converged its first two frames with the
@@ -588,7 +590,7 @@ def validate_so_healthy(ctx: CheckContext) -> CheckResult:
     settings = SOSettings(mode="deformable", executor=str(ctx.options.get("executor", "serial")),
                           workers=int(ctx.options["workers"]) if "workers" in ctx.options else None,
                           chunk=chunk, **cost,
-                          **({} if budget is None else {"frame_cpu_limit_s": float(budget)}))
+                          **({} if budget is None else {"frame_work_limit": int(budget)}))
     t_so = time.perf_counter()
     resume = str(ctx.options.get("resume", "0")).lower() in ("1", "true", "yes")
     so = static_optimization(pkg, inp["kin"], inp["id"], settings, out_dir=ctx.options.get("checkpoints"),
@@ -712,8 +714,9 @@ def _deformable_bench(ctx: CheckContext) -> dict[str, Any]:
     ms = 1e3 * run_s.stack("solve_s").astype(float)
     cpu = 1e3 * run_s.stack("cpu_s").astype(float)
     same = all(np.array_equal(run_s.stack(k), run_p.stack(k), equal_nan=True)
-               for k in ("activation", "secondary", "tf_total_n"))
+               for k in ("activation", "secondary", "tf_total_n", "evaluations"))
     return {"frames": kin.n, "ms": ms, "cpu_ms": cpu, "serial_wall": serial_wall,
+            "evaluations": run_s.stack("evaluations").astype(float),
             "pool_wall": pool_wall, "same": same, "rigid_ms": rigid_ms,
             "converged": float(np.mean(run_s.stack("converged").astype(bool)))}
 

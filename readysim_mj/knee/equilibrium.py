@@ -67,6 +67,7 @@ from typing import Any
 import mujoco
 import numpy as np
 
+from readysim_mj import work
 from readysim_mj.errors import ModelError, SolverError
 from readysim_mj.knee.kinematics import side_loads
 from readysim_mj.knee.ligaments import LINEAR_SUFFIX, ligament_tendon_ids
@@ -848,6 +849,7 @@ def _inverse(ctx: _Context, m, d) -> None:
 
 
 def _residual_on(ctx, m, d, coords, rl, jmap) -> tuple[np.ndarray, float]:
+    work.tick()
     _set_qpos(ctx, d, coords)
     _inverse(ctx, m, d)
     qa, bal = _applied(ctx, m, d, rl, jmap)

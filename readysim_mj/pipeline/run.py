@@ -880,7 +880,7 @@ def _run_trial(cfg: PipelineConfig, pkg: Any, pkg_key: str, tc: TrialConfig, out
     so_npz = tdir / "so.npz"
     t0 = time.perf_counter()
     if resume and state.fresh(f"so/{tc.name}", so_key, [so_npz]):
-        so = _load_npz(SOResult, so_npz, {"settings": lambda d: SOSettings(**d)})
+        so = _load_npz(SOResult, so_npz, {"settings": lambda d: SOSettings.from_saved(d, so_npz)})
         kin, loads, idr = _so_inputs(cfg, pkg, ik, tc)
         _reserves(cfg, pkg, idr.coordinates, notes)
     else:

@@ -90,7 +90,7 @@ The warm chain can carry a worse local optimum along the stance (measured on len
 overground_17 at 1.505 s: both starts converge strictly, cost 8473.5 warm with the quadriceps
 off and PF 0.014 BW, 8217.9 cold with PF 0.377 BW). With ``TWO_STARTS`` a warm-started frame
 also runs from the cold start and keeps the better result (converged before feasible before
-the rest, then the lower cost; ``frame_cpu_limit_s`` applies to each start). Measured over the
+the rest, then the lower cost; ``frame_work_limit`` applies to each start). Measured over the
 34 stance frames (2 workers): the chain moves to the quadriceps-on basin (PF 0.3-1.0 BW from
 1.365 s) but converges strictly on 7 of 34 frames instead of 14, at 17.3 s CPU per frame
 (median) instead of 3.07 s; off by default until the activation fixed point converges in that
@@ -170,6 +170,7 @@ from typing import Any
 import mujoco
 import numpy as np
 
+from readysim_mj import work
 from readysim_mj.errors import ModelError, ReadySimError, SolverError
 from readysim_mj.knee.kinematics import side_loads
 
@@ -469,6 +470,7 @@ class _Static:
         from readysim_mj.knee.ligaments import tendon_jacobian
 
         m, d = self.km.model, self.km.data
+        work.tick()
         if self.fast is not None:
             d.qpos[:] = self.qpos0
             d.qpos[self.fast] = qs
@@ -537,7 +539,7 @@ def solve_frame_deformable(dm: DeformableModel, q: np.ndarray, qdot: np.ndarray,
     from readysim_mj.so.inverse_dynamics import map_state
     from readysim_mj.so.problem import frame_matrices
 
-    t0, c0 = _time.perf_counter(), _time.process_time()
+    t0, c0, w0 = _time.perf_counter(), _time.process_time(), work.now()
     method = DEFAULT_METHOD if method is None else method
     if method not in ("trust", "equilibrate", "sqp", "reduced", "polished"):
         raise ReadySimError(f"deformable method {method!r}, expected 'polished', 'reduced', "
@@ -616,7 +618,8 @@ def solve_frame_deformable(dm: DeformableModel, q: np.ndarray, qdot: np.ndarray,
         converged_, reason_ = _pinned_check(rp_, prim_all, free, st.residual_tol, converged_, reason_)
         report = static.report()  # state(qs_) left the knee solver's data at the solution
         return _frame_result(dm_all, x_, F_, qs_, report, rp_, rs_, converged_, reason_, it_,
-                             _time.perf_counter() - t0, _time.process_time() - c0, whole, cost_)
+                             _time.perf_counter() - t0, _time.process_time() - c0,
+                             work.now() - w0, whole, cost_)
 
     if method in ("equilibrate", "trust", "reduced", "polished"):
         loop = {"equilibrate": _equilibrate_loop, "trust": _trust_loop,
@@ -897,12 +900,14 @@ def _settle(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, F: np.ndarray
     return solve_secondary(dm.pkg, q, loads, init=np.asarray(init, float), **opts)
 
 
-def _over_budget(limit: float | None, c_start: float, it: int) -> str | None:
-    """The 'time budget' reason once a frame has used ``limit`` s of process CPU since
-    ``c_start`` (never before its first linearisation), else None."""
-    if limit is not None and it > 0 and _time.process_time() - c_start > limit:
-        return (f"time budget: {limit:g} s CPU (SOSettings.frame_cpu_limit_s) used after "
-                f"{it} linearisations")
+def _over_budget(limit: int | None, w_start: int, it: int) -> str | None:
+    """The 'work budget' reason once a stage has made ``limit`` model evaluations
+    (:mod:`readysim_mj.work`) since ``w_start`` (never before its first linearisation), else
+    None. Counted in evaluations, not seconds, so where it stops a stage never depends on the
+    machine's load or the executor."""
+    if limit is not None and it > 0 and work.now() - w_start >= limit:
+        return (f"work budget: {limit:d} model evaluations (SOSettings.frame_work_limit) used "
+                f"after {it} linearisations")
     return None
 
 
@@ -924,8 +929,8 @@ def _equilibrate_loop(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, qs:
     rscale = np.where(dm.rot, 1.0 / _LS, 1.0)
     tol_s = np.where(dm.rot, st.eq_tol_torque, st.eq_tol_force)
     lo_x, hi_x = som.min_control.copy(), som.max_control.copy()
-    c_start = _time.process_time()
-    limit = st.frame_cpu_limit_s
+    c_start = work.now()
+    limit = st.frame_work_limit
     eq_ok = False
     if warm or not COLD_QP_FIRST:
         S = state(qs)
@@ -1017,7 +1022,7 @@ def _equilibrate_loop(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, qs:
                   f"{it} linearisations: QP proposal change {feas_best[0]:.3g} >= "
                   f"tol_activation {st.tol_activation:g}")
     _, qs, x, F, rp, rs, cost = best
-    if not converged and reason.startswith(("no convergence", "time budget")):
+    if not converged and reason.startswith(("no convergence", "work budget")):
         reason += (f" (equilibrate: secondary residual {np.max(np.abs(rs) / tol_s):.3g} x tol, "
                    f"primary {np.max(np.abs(rp), initial=0.0):.3g}, QP {status})")
     return qs, x, F, rp, rs, converged, reason, it, cost
@@ -1074,7 +1079,7 @@ def _reduced_loop(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, qs: np.
     rscale = np.where(dm.rot, 1.0 / _LS, 1.0)
     tol_s = np.where(dm.rot, st.eq_tol_torque, st.eq_tol_force)
     lo_x, hi_x = som.min_control.copy(), som.max_control.copy()
-    c_start, limit, p = _time.process_time(), st.frame_cpu_limit_s, st.exponent
+    c_start, limit, p = work.now(), st.frame_work_limit, st.exponent
     rtol = max(float(st.residual_tol), 1e-12)
     last = {"qs": np.asarray(qs, float).copy(), "n": 0}
     memo: dict[bytes, tuple] = {}
@@ -1247,7 +1252,7 @@ def _trust_loop(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, qs: np.nd
     tol_s = np.where(dm.rot, st.eq_tol_torque, st.eq_tol_force)
     lo_x, hi_x = som.min_control.copy(), som.max_control.copy()
     p = st.exponent
-    c_start, limit = _time.process_time(), st.frame_cpu_limit_s
+    c_start, limit = work.now(), st.frame_work_limit
 
     def cost_of(S: Mapping[str, Any], xx: np.ndarray) -> float:
         s_, o_ = _weights(som, S["mats"]["F1"], S["mats"]["P"])
@@ -1369,7 +1374,7 @@ def _trust_loop(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, qs: np.nd
                 reason = (f"stalled: the activation trust region collapsed ({delta:.2g}) at "
                           f"activation proposal {da:.3g}")
                 break
-    if not converged and reason.startswith(("no convergence", "time budget", "stalled")):
+    if not converged and reason.startswith(("no convergence", "work budget", "stalled")):
         reason += (f" (trust: secondary residual {np.max(np.abs(rs) / tol_s):.3g} x tol, "
                    f"primary {np.max(np.abs(rp), initial=0.0):.3g}, knee solve "
                    f"{'converged' if eq.converged else 'unconverged'}, QP {status})")
@@ -1378,7 +1383,7 @@ def _trust_loop(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, qs: np.nd
 
 def _frame_result(dm: DeformableModel, x: np.ndarray, F: np.ndarray, qs: np.ndarray,
                   report: Mapping[str, Any], rp: np.ndarray, rs: np.ndarray, converged: bool,
-                  reason: str, it: int, wall: float, cpu: float,
+                  reason: str, it: int, wall: float, cpu: float, evaluations: int,
                   cost: float, objective: float | None = None) -> dict[str, np.ndarray]:
     """The frame's arrays; cost: the whole SO cost (pinned reserves included), objective: what
     the frame's optimisation minimised (without them; ``_result_rank`` compares it)."""
@@ -1415,6 +1420,7 @@ def _frame_result(dm: DeformableModel, x: np.ndarray, F: np.ndarray, qs: np.ndar
         "objective": np.float64(cost if objective is None else objective),
         "converged": np.bool_(converged),
         "solve_s": np.float64(wall), "cpu_s": np.float64(cpu), "iterations": np.int64(it),
+        "evaluations": np.int64(evaluations),
         "secondary": np.asarray(qs, float), "secondary_residual": np.asarray(rs, float),
         "ligament_force": lig,
         "tf_total_n": np.float64(tf[0]), "tf_medial_n": np.float64(tf[1]),

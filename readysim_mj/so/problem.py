@@ -27,14 +27,15 @@ from __future__ import annotations
 
 import math
 import time as _time
-from collections.abc import Sequence
-from dataclasses import dataclass, field
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, ClassVar
 
 import mujoco
 import numpy as np
 
+from readysim_mj import work
 from readysim_mj.errors import FormatError, ModelError, ReadySimError
 from readysim_mj.so.inputs import Kinematics
 from readysim_mj.so.inverse_dynamics import IDModel, IDResult, id_model, map_state
@@ -158,15 +159,20 @@ class SOSettings:
     (N m or N); executor/workers: how the frames run (``readysim_mj.parallel.run_frames``:
     'serial', 'process', 'dask', 'dask://HOST:PORT'); cold_start: where a frame without a
     predecessor starts its secondary coordinates: 'default' (the package's neutral values, clear
-    of the marker fit's penetrations) or 'kinematics' (the given q); frame_cpu_limit_s: the
-    process CPU budget of each stage of a deformable frame's solve (the alternation, then its
-    SLSQP polish, for each start: a warm start that leans on a reserve is followed by a cold
-    one), after which the stage stops with its best iterate flagged unconverged ("time
+    of the marker fit's penetrations) or 'kinematics' (the given q); frame_work_limit: the
+    budget of each stage of a deformable frame's solve (the alternation, then its SLSQP polish,
+    for each start: a warm start that leans on a reserve is followed by a cold one), in model
+    evaluations (``readysim_mj.work``: one knee-residual, static-force or muscle-matrix
+    evaluation), after which the stage stops with its best iterate flagged unconverged ("work
     budget", None: no limit), so one hard frame cannot hold a run for hours: a frame uses at
-    most 2x the budget (one start) or 4x (two). Measured on lenhart2015 overground_17: 75 s
-    converged the cold start at 1.705 s in 106 s CPU, 300 s in 319 s (the alternation ran on
-    longer before the polish), and ``validate so-healthy`` converged 34 of 34 frames at 75 s
-    (the default since); chunk: consecutive deformable frames per warm-started chain, the unit a
+    most about 2x the budget (one start) or 4x (two). Counted in evaluations, not seconds, so a
+    budget that binds cuts the stage at the same iterate whatever the executor or the machine's
+    load (a CPU-time budget made a 2-worker pool differ from the serial run: measured on DM og3,
+    ``bench so``). 20,000 evaluations: about 75 s of CPU on lenhart2015 (its knee solve makes
+    180-275 evaluations per CPU second here), the CPU budget ``validate so-healthy`` converged
+    34 of 34 frames with before; about 150 s on DM (85-145 a second: its implant meshes'
+    elastic foundation is slower), where og3's bench frames need at most 12,491 in all
+    (measured without a budget); chunk: consecutive deformable frames per warm-started chain, the unit a
     worker takes (None: ``readysim_mj.parallel.DEFAULT_CHUNK``); the results depend on it (a
     chain's first frame starts cold), never on the executor or the worker count.
 
@@ -193,12 +199,26 @@ class SOSettings:
     executor: str = "serial"
     workers: int | None = None
     cold_start: str = "kinematics"
-    frame_cpu_limit_s: float | None = 75.0
+    frame_work_limit: int | None = 20_000
     chunk: int | None = None
     min_activation: float = 0.0
     # settings added after checkpoints were written, at their behaviour-preserving value: left
     # out of the checkpoint fingerprint (readysim_mj.parallel), so those runs still resume
     __digest_neutral__: ClassVar[dict[str, Any]] = {"min_activation": 0.0}
+    # settings earlier versions saved that this one no longer has: frame_cpu_limit_s (the
+    # frames' budget is counted in model evaluations now, frame_work_limit)
+    __retired__: ClassVar[tuple[str, ...]] = ("frame_cpu_limit_s",)
+
+    @classmethod
+    def from_saved(cls, d: Mapping[str, Any], where: Any = None) -> SOSettings:
+        """Settings as a saved result holds them (``dataclasses.asdict``): retired keys are
+        dropped, an unknown one is a FormatError naming ``where``."""
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known - set(cls.__retired__))
+        if unknown:
+            raise FormatError(f"saved SO settings have unknown keys {unknown}; expected some of "
+                              f"{sorted(known)}", where)
+        return cls(**{k: v for k, v in d.items() if k in known})
 
 
 @dataclass(frozen=True, eq=False)
@@ -463,6 +483,7 @@ def frame_matrices(som: SOModel, data: Any, qpos: np.ndarray, qvel: np.ndarray,
     from readysim_mj.muscles.hill import hill_force
 
     m = som.idm.model
+    work.tick()
     data.qpos[:] = qpos
     data.qvel[:] = qvel
     mujoco.mj_kinematics(m, data)
