@@ -51,7 +51,7 @@ leave the optimisation, their reserves pinned by their own balance at the soluti
 (``_free_rows``, ``_fill_free``), as a rigid SO's residuals are: at 1.705-1.745 s, TF 2.3-2.6
 BW instead of 5.05-5.52. (An earlier try gave those reserves zero weight instead; its run only
 looked stuck: the default chunk of 32 frames had given one worker 32 of the 34 frames.)
-The chain's first frames (heel strike, cold started) then run out of their CPU budget while the
+The chain's first frames (heel strike, cold started) then run out of their budget while the
 frames after them converge, so ``deformable_frames`` ends with backward passes (``BACKWARD``,
 ``_backward``): an unconverged frame whose successor converged is solved again warm from it.
 Late stance (1.725-1.845 s) failed in the chain with the quadriceps off and the patella barely
@@ -1030,7 +1030,7 @@ def _equilibrate_loop(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, qs:
 
 
 class _OverBudget(Exception):
-    """Raised inside the reduced solve when a frame's CPU budget is spent."""
+    """Raised inside the reduced solve when a stage's work budget is spent."""
 
 
 class _Settled(Exception):
@@ -1513,7 +1513,7 @@ def _backward(frames: Sequence[Mapping[str, np.ndarray]], results: list[Any],
     dicts with warm_* entries, pass number)`` returns (their results, None for a failed one;
     which of them were computed in this call), so a pass runs on the run's executor. A
     replaced frame's solve_s/cpu_s are its retry's. Measured on lenhart2015 overground_17 (34
-    stance frames): the chain's first frames (heel strike, cold) run out of their CPU budget
+    stance frames): the chain's first frames (heel strike, cold) run out of their budget
     while the frame after them, warm, converges; frame 1.345 s warm from 1.365 s converged in
     29 s CPU. Returns the results, which frames a pass replaced, and which of those were
     computed in this call (not reloaded from a pass's checkpoints). ``tried``: frames not to
