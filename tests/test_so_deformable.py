@@ -677,6 +677,33 @@ def test_gait_metrics_on_a_synthetic_stance() -> None:
     assert _gait_metrics(so, (0.0, 1.0), ev, "_r")["tf_two_peaks"] is False
 
 
+def test_an_in_memory_edit_the_workers_would_lose_is_refused(tmp_path: Path) -> None:
+    """The deformable SO's workers load the package from disk and carry only numeric muscle
+    fields: another in-memory edit (a coordinate's role, a muscle's tendon) is an error that
+    names the package and the field, not a run of the package on disk."""
+    import copy
+    from dataclasses import replace
+
+    import readysim_mj.so.deformable as deformable
+    from readysim_mj.mjcf.package import load_package, write_package
+
+    src = _slider_pendulum()
+    pkg = load_package(write_package(src.spec, src.meta, tmp_path / "pkg"))
+    meta = copy.deepcopy(pkg.meta)
+    meta["coordinates"][-1]["role"] = "held"
+    with pytest.raises(ReadySimError, match="'coordinates'") as e:
+        deformable._muscle_overrides(replace(pkg, meta=meta))
+    assert str(tmp_path / "pkg") in str(e.value)
+    meta = copy.deepcopy(pkg.meta)
+    meta["muscles"][0]["tendon"] = "elsewhere"
+    with pytest.raises(ReadySimError, match=r"muscles\[.*\]\.tendon"):
+        deformable._muscle_overrides(replace(pkg, meta=meta))
+    meta = copy.deepcopy(pkg.meta)
+    meta["muscles"].pop()
+    with pytest.raises(ReadySimError, match="muscle list"):
+        deformable._muscle_overrides(replace(pkg, meta=meta))
+
+
 def test_in_memory_strength_edit_reaches_the_workers(tmp_path: Path) -> None:
     """A package on disk whose muscles are made stronger in memory (as so-etibia's strength
     factor): its deformable frames, run through the workers that load the package from disk,

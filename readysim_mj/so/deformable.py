@@ -1469,14 +1469,27 @@ def _muscle_overrides(pkg: Any) -> dict[str, dict[str, Any]]:
     (numbers only), so the workers, which load the package from disk, use the edited values."""
     from readysim_mj.mjcf.package import read_meta
 
-    on_disk = {m.get("name"): m for m in read_meta(pkg.path).get("muscles", [])}
+    disk = read_meta(pkg.path)
+    # any other in-memory edit would be silently lost in the workers: refuse it
+    other = sorted(k for k in set(pkg.meta) | set(disk)
+                   if k != "muscles" and pkg.meta.get(k) != disk.get(k))
+    on_disk = {m.get("name"): m for m in disk.get("muscles", [])}
     out: dict[str, dict[str, Any]] = {}
     for mu in pkg.meta.get("muscles", []):
         ref = on_disk.get(mu.get("name"), {})
         diff = {k: v for k, v in mu.items() if isinstance(v, int | float) and not isinstance(v, bool)
                 and ref.get(k) != v}
+        rest = sorted(k for k in set(mu) | set(ref) if k not in diff and mu.get(k) != ref.get(k))
+        if rest:
+            other.append(f"muscles[{mu.get('name')}].{rest[0]}")
         if diff:
             out[mu["name"]] = diff
+    if other or len(on_disk) != len(pkg.meta.get("muscles", [])):
+        what = other[0] if other else "the muscle list"
+        raise ReadySimError(f"the package in memory differs from its files at {pkg.path} in "
+                            f"{what!r}; the deformable SO's workers load the package from disk "
+                            "and carry only numeric muscle fields (e.g. a strength factor): "
+                            "save the edited package (readysim_mj.mjcf.package) and run on that")
     return out
 
 
