@@ -166,15 +166,16 @@ class SOSettings:
     evaluation), after which the stage stops with its best iterate flagged unconverged ("work
     budget", None: no limit), so one hard frame cannot hold a run for hours: a frame uses at
     most about 2x the budget (one start) or 4x (two). Counted in evaluations, not seconds, so a
-    budget that binds cuts the stage at the same iterate whatever the executor or the machine's
-    load (a CPU-time budget made a 2-worker pool differ from the serial run: measured on DM og3,
-    ``bench so``). 20,000 evaluations: about 75 s of CPU on lenhart2015 (its knee solve makes
-    180-275 evaluations per CPU second here), the CPU budget ``validate so-healthy`` converged
-    34 of 34 frames with before (a run whose cuts fell where that machine's load put them);
-    with 20,000 it converges 29 of 34 (the heel-strike frames 1.265-1.325 s and 1.725 s, the
-    chain's first frames there using 40,000-62,000 evaluations; measured); about 150 s on DM (85-145 a second: its implant meshes'
-    elastic foundation is slower), where og3's bench frames need at most 12,491 in all
-    (measured without a budget); chunk: consecutive deformable frames per warm-started chain, the unit a
+    budget that binds cuts the stage at the same iterate whatever the executor or the
+    machine's load (a CPU-time budget made a 2-worker pool differ from the serial run:
+    measured on DM og3, ``bench so``). 20,000 evaluations: about 75 s of CPU on lenhart2015
+    (its knee solve makes 180-275 evaluations per CPU second here), the CPU budget
+    ``validate so-healthy`` converged 34 of 34 frames with before (a run whose cuts fell where
+    that machine's load put them); with 20,000 it converges 29 of 34 (not the heel-strike
+    frames 1.265-1.325 s and 1.725 s; the chain's first frames there used 40,000-62,000
+    evaluations; measured); about 150 s on DM (85-145 a second: its implant meshes' elastic
+    foundation is slower), where og3's bench frames need at most 12,491 in all (measured
+    without a budget); chunk: consecutive deformable frames per warm-started chain, the unit a
     worker takes (None: ``readysim_mj.parallel.DEFAULT_CHUNK``); the results depend on it (a
     chain's first frame starts cold), never on the executor or the worker count.
 
