@@ -929,7 +929,7 @@ def _equilibrate_loop(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, qs:
     rscale = np.where(dm.rot, 1.0 / _LS, 1.0)
     tol_s = np.where(dm.rot, st.eq_tol_torque, st.eq_tol_force)
     lo_x, hi_x = som.min_control.copy(), som.max_control.copy()
-    c_start = work.now()
+    w_start = work.now()
     limit = st.frame_work_limit
     eq_ok = False
     if warm or not COLD_QP_FIRST:
@@ -946,7 +946,7 @@ def _equilibrate_loop(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, qs:
     trust = TRUST0 if ADAPT_TRUST_EQ else TRUST_MAX
     feasible, feas_best = 0, (np.inf, None)
     while it < st.max_outer:
-        if (over := _over_budget(limit, c_start, it)) is not None:
+        if (over := _over_budget(limit, w_start, it)) is not None:
             reason = over
             break
         it += 1
@@ -1079,7 +1079,7 @@ def _reduced_loop(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, qs: np.
     rscale = np.where(dm.rot, 1.0 / _LS, 1.0)
     tol_s = np.where(dm.rot, st.eq_tol_torque, st.eq_tol_force)
     lo_x, hi_x = som.min_control.copy(), som.max_control.copy()
-    c_start, limit, p = work.now(), st.frame_work_limit, st.exponent
+    w_start, limit, p = work.now(), st.frame_work_limit, st.exponent
     rtol = max(float(st.residual_tol), 1e-12)
     last = {"qs": np.asarray(qs, float).copy(), "n": 0}
     memo: dict[bytes, tuple] = {}
@@ -1087,7 +1087,7 @@ def _reduced_loop(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, qs: np.
     def settled(z: np.ndarray, budget: bool = True) -> tuple:
         key = z.tobytes()
         if key not in memo:
-            if budget and (over := _over_budget(limit, c_start, last["n"] + 1)) is not None:
+            if budget and (over := _over_budget(limit, w_start, last["n"] + 1)) is not None:
                 raise _OverBudget(over)
             eq, qn = _consistent_settle(dm, q, extra, z, last["qs"], state, residual, tol_s,
                                         max_restarts=SETTLE_RESTARTS)
@@ -1252,7 +1252,7 @@ def _trust_loop(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, qs: np.nd
     tol_s = np.where(dm.rot, st.eq_tol_torque, st.eq_tol_force)
     lo_x, hi_x = som.min_control.copy(), som.max_control.copy()
     p = st.exponent
-    c_start, limit = work.now(), st.frame_work_limit
+    w_start, limit = work.now(), st.frame_work_limit
 
     def cost_of(S: Mapping[str, Any], xx: np.ndarray) -> float:
         s_, o_ = _weights(som, S["mats"]["F1"], S["mats"]["P"])
@@ -1296,7 +1296,7 @@ def _trust_loop(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, qs: np.nd
     A = b = np.zeros(0)
     converged, reason = False, f"no convergence in {st.max_outer} linearisations"
     while it < st.max_outer:
-        if (over := _over_budget(limit, c_start, it)) is not None:
+        if (over := _over_budget(limit, w_start, it)) is not None:
             reason = over
             break
         it += 1
@@ -1466,7 +1466,8 @@ def deformable_init(package_path: str, reserves: Sequence[Any] | None, settings:
 
 def _muscle_overrides(pkg: Any) -> dict[str, dict[str, Any]]:
     """The muscle metadata of the in-memory ``pkg`` that differs from its package on disk
-    (numbers only), so the workers, which load the package from disk, use the edited values."""
+    (numbers only), so the workers, which load the package from disk, use the edited values;
+    any other difference from the files is a ReadySimError (the workers would lose it)."""
     from readysim_mj.mjcf.package import read_meta
 
     disk = read_meta(pkg.path)

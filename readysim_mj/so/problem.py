@@ -168,8 +168,8 @@ class SOSettings:
     most about 2x the budget (one start) or 4x (two). Counted in evaluations, not seconds, so a
     budget that binds cuts the stage at the same iterate whatever the executor or the
     machine's load (a CPU-time budget made a 2-worker pool differ from the serial run:
-    measured on DM og3, ``bench so``). 20,000 evaluations: about 75 s of CPU on lenhart2015
-    (its knee solve makes 180-275 evaluations per CPU second here), the CPU budget
+    measured on DM og3, ``bench so``). 20,000 evaluations: about 75-110 s of CPU on
+    lenhart2015 (its knee solve makes 180-273 evaluations per CPU second here), the CPU budget
     ``validate so-healthy`` converged 34 of 34 frames with before (a run whose cuts fell where
     that machine's load put them); with 20,000 it converges 29 of 34 (not the heel-strike
     frames 1.265-1.325 s and 1.725 s; the chain's first frames there used 40,000-62,000
