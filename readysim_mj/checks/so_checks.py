@@ -333,6 +333,7 @@ def bench_so(ctx: CheckContext) -> CheckResult:
 
 LENHART_DIR = "lenhart2015"
 LENHART_TRIAL = "motion_analysis/overground_17"
+LENHART_OSIM = "lenhart2015.osim"
 DM_DIR = "grand_challenge_DM"
 DM_TRIAL = "motion_analysis/DM_ngait_og3"
 STANCE_THRESHOLD_N = 20.0
@@ -559,14 +560,16 @@ def _gait_metrics(so: Any, stance: tuple[float, float], events: dict[str, float 
 def validate_so_healthy(ctx: CheckContext) -> CheckResult:
     """Deformable-knee static optimization over the right stance of lenhart2015 overground_17:
     IK (run_ik), 6 Hz kinematics, inverse dynamics with the force plates, deformable SO.
-    Options: executor, workers, chunk, frame_work_limit (model evaluations), step (marker frames per SO frame),
+    Options: executor, workers, chunk, frame_work_limit (model evaluations), min_activation (the
+    activations' floor; default the one lenhart2015.osim declares, ``declared_activation_floor``),
+    step (marker frames per SO frame),
     out_dir (the result's STO/CSV/JSON), checkpoints=DIR (the per-frame checkpoints, so a
     killed validation continues with resume=1), work_dir (the converted package).
     protocol=ch4: the dissertation's chapter 4 protocol instead (4.3.3): CH4_TIME_POINTS time
     points evenly from contralateral toe-off to heel strike, the cost sum (F/PCSA)^3; its result
     is filed as ``so-healthy@ch4`` (metric ``variant``) beside the stance run."""
     from readysim_mj.parallel import DEFAULT_CHUNK
-    from readysim_mj.so import SOSettings, static_optimization
+    from readysim_mj.so import SOSettings, declared_activation_floor, static_optimization
 
     t_start = time.perf_counter()
     pkg = _converted(ctx, LENHART_DIR, "lenhart2015")
@@ -587,9 +590,17 @@ def validate_so_healthy(ctx: CheckContext) -> CheckResult:
     # quadriceps off and then failed 1.645-1.685 s on their CPU budget (the 32-frame chain,
     # quadriceps on there, converged 1.605-1.645 s in 2-22 s CPU each)
     chunk = int(ctx.options["chunk"]) if "chunk" in ctx.options else None
+    # the activations' floor the model declares (lenhart2015.osim: minimum_activation 0.01 on
+    # every muscle). Measured at 0 (session 12): with the vasti off at heel strike the patella,
+    # held by nothing, rolled to pf_flex 1.1-1.3 rad at 1.305-1.325 s, and from there no knee
+    # solve under a small quadriceps force converged, so the activations oscillated between
+    # the two branches (QP proposals 0.006-0.09): 29 of 34 frames converged; at 0.01 the first
+    # 6 frames (1.265-1.365 s) converged in 51 s, 0.4-1.8 thousand evaluations each
+    floor = (float(ctx.options["min_activation"]) if "min_activation" in ctx.options
+             else declared_activation_floor(root / LENHART_OSIM))
     settings = SOSettings(mode="deformable", executor=str(ctx.options.get("executor", "serial")),
                           workers=int(ctx.options["workers"]) if "workers" in ctx.options else None,
-                          chunk=chunk, **cost,
+                          chunk=chunk, min_activation=floor, **cost,
                           **({} if budget is None else {"frame_work_limit": int(budget)}))
     t_so = time.perf_counter()
     resume = str(ctx.options.get("resume", "0")).lower() in ("1", "true", "yes")
@@ -613,6 +624,7 @@ def validate_so_healthy(ctx: CheckContext) -> CheckResult:
         "frames": int(so.time.shape[0]),
         "stance_s": list(inp["stance"]),
         "body_weight_n": bw,
+        "min_activation": floor,
         "converged_fraction": float(np.mean(so.converged)),
         "tf_peak_bw": tf_bw,
         "tf_peak_bw_upper": tf_bw,

@@ -156,6 +156,7 @@ two, else MuJoCo's contact of the model's pairs (every explicit pair).
 
 from __future__ import annotations
 
+import contextvars
 import copy
 import logging
 import math
@@ -234,6 +235,12 @@ REDUCED_CALM = 3  # reduced: this many consecutive SLSQP steps with activations 
 #   knee solves' tolerance keeps out of reach: 40 iterations at 3e-4 N m, steps <= 5e-5)
 BACKWARD = True  # deformable_frames: unconverged frames retried warm from a converged successor
 RESTART = True  # deformable_frames: runs of unconverged frames re-solved in a chain from a cold start
+CONTINUATION = True  # _settle: a failed knee solve is continued in the load from the frame's anchors
+ANCHORS_KEPT = 8  # _settle: converged knee equilibria a frame keeps as continuation starts
+CONTINUE_TRIES = 2  # _settle: anchors a failed knee solve is continued from
+CONTINUE_STEP = 0.25  # _continued: first step of the load parameter
+CONTINUE_MIN_STEP = 1.0 / 32  # _continued: the step below which a continuation gives up
+CONTINUE_ITER = 30  # _continued: iteration cap of an intermediate solve
 CONDENSE = True  # equilibrate: the QP's secondary rows eliminated through K_ss (see module docs)
 
 
@@ -536,6 +543,17 @@ def solve_frame_deformable(dm: DeformableModel, q: np.ndarray, qdot: np.ndarray,
     with slacks sigma on the secondary rows (weight ``SLACK_WEIGHT``, so the QP is always
     feasible) and a small cost on dq; a step whose actual residual is not smaller is refused
     and the trust region shrunk."""
+    token = _FRAME_ANCHORS.set(_Anchors())  # this frame's knee equilibria (``_settle``)
+    try:
+        return _solve_frame(dm, q, qdot, tau, warm, data, method)
+    finally:
+        _FRAME_ANCHORS.reset(token)
+
+
+def _solve_frame(dm: DeformableModel, q: np.ndarray, qdot: np.ndarray, tau: np.ndarray,
+                 warm: Mapping[str, np.ndarray] | None, data: Any | None,
+                 method: str | None) -> dict[str, np.ndarray]:
+    """:func:`solve_frame_deformable`'s body, with the frame's anchors set."""
     from readysim_mj.so.inverse_dynamics import map_state
     from readysim_mj.so.problem import frame_matrices
 
@@ -885,19 +903,111 @@ def _fd_stiffness(dm: DeformableModel, static: _Static, qs: np.ndarray, extra: n
     return K
 
 
+class _Anchors:
+    """The knee equilibria a frame has converged so far (muscle tensions, secondary coordinates),
+    the starts of ``_settle``'s load continuation; set for the duration of one frame
+    (``_FRAME_ANCHORS``, per thread: a Dask worker's threads keep their own)."""
+
+    def __init__(self) -> None:
+        self.items: list[tuple[np.ndarray, np.ndarray]] = []
+
+    def add(self, F: np.ndarray, qs: np.ndarray) -> None:
+        self.items.append((np.asarray(F, float).copy(), np.asarray(qs, float).copy()))
+        if len(self.items) > ANCHORS_KEPT:
+            del self.items[1]  # the frame's first equilibrium stays (its start's seat)
+
+    def starts(self, F: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Anchors to continue from, best first: the one nearest in tension (max |dF|), the
+        frame's first, the latest; at most ``CONTINUE_TRIES``, none with the same tensions."""
+        if not self.items:
+            return []
+        near = min(self.items, key=lambda a: float(np.max(np.abs(a[0] - F), initial=0.0)))
+        out: list[tuple[np.ndarray, np.ndarray]] = []
+        for a in (near, self.items[0], self.items[-1]):
+            if all(a is not b for b in out) and float(np.max(np.abs(a[0] - F), initial=0.0)) > 0:
+                out.append(a)
+        return out[:CONTINUE_TRIES]
+
+
+_FRAME_ANCHORS: contextvars.ContextVar[_Anchors | None] = contextvars.ContextVar(
+    "readysim_frame_anchors", default=None)
+
+
 def _settle(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, F: np.ndarray,
             init: np.ndarray, **kw: Any) -> Any:
     """The knee solver's equilibrium of the secondary coordinates at the primary pose of q under
     the muscle tensions F and the frame's inertial/external share (coordinate forces -extra on
-    the secondary rows): :func:`readysim_mj.knee.equilibrium.solve_secondary`."""
+    the secondary rows): :func:`readysim_mj.knee.equilibrium.solve_secondary`.
+
+    Inside a frame (``_FRAME_ANCHORS`` set) a solve that does not converge from ``init`` (or
+    raises SolverError) is continued in the load from the frame's converged equilibria
+    (``_Anchors.starts``): the tensions moved from an anchor's to F in steps, each solve
+    started at the last one's solution (``_continued``). The knee's equilibrium is not unique
+    where a muscle is slack, and the solver's path from a far start decides which it finds:
+    measured on lenhart2015 overground_17 at 1.325 s, with the vasti at 0.01-0.04 activation
+    every direct solve stalled (residual 63-296 x tol) with the patella rolled to pf_flex
+    0.8-1.1 rad, including from the seat of the next frame, while the continuation from
+    the vasti at 0.09 (converged, pf_flex 0.21 rad) converged at every level down to 0.005
+    in 3-4 iterations each (pf_flex 0.17-0.23 rad)."""
     from readysim_mj.knee.equilibrium import Loads, solve_secondary
 
     st = dm.som.settings
     names = dm.som.idm.coordinates
-    loads = Loads(muscle_forces=dict(zip(dm.som.muscle_names, map(float, F), strict=True)),
-                  coordinate_forces={names[j]: -float(extra[j]) for j in dm.sec})
     opts = {"tol_force": st.eq_tol_force, "tol_torque": st.eq_tol_torque, **kw}
-    return solve_secondary(dm.pkg, q, loads, init=np.asarray(init, float), **opts)
+
+    def solve(Fv: np.ndarray, start: np.ndarray, **o: Any) -> Any:
+        loads = Loads(muscle_forces=dict(zip(dm.som.muscle_names, map(float, Fv), strict=True)),
+                      coordinate_forces={names[j]: -float(extra[j]) for j in dm.sec})
+        return solve_secondary(dm.pkg, q, loads, init=np.asarray(start, float), **o)
+
+    anchors = _FRAME_ANCHORS.get()
+    F = np.asarray(F, float)
+    error: SolverError | None = None
+    try:
+        eq = solve(F, init, **opts)
+    except SolverError as e:
+        if anchors is None or not anchors.items or not CONTINUATION:
+            raise
+        eq, error = None, e
+    if anchors is None or not CONTINUATION:
+        return eq
+    if eq is None or not eq.converged:
+        for Fa, qa in anchors.starts(F):
+            got = _continued(solve, Fa, qa, F, opts)
+            if got is not None:
+                eq = got
+                break
+        if eq is None:  # the direct solve raised and no continuation converged
+            assert error is not None
+            raise error
+    if eq.converged:
+        anchors.add(F, np.clip(np.asarray(eq.secondary, float), dm.lower, dm.upper))
+    return eq
+
+
+def _continued(solve: Any, Fa: np.ndarray, qa: np.ndarray, F: np.ndarray,
+               opts: Mapping[str, Any]) -> Any:
+    """The equilibrium under tensions F reached from the anchor (Fa, qa) by load continuation:
+    F(s) = Fa + s (F - Fa), s from 0 to 1 in steps of ``CONTINUE_STEP`` (grown by half after a
+    converged step, halved after a failed one, given up below ``CONTINUE_MIN_STEP``), each
+    solve started at the previous one's solution. Returns the final Equilibrium (converged)
+    or None."""
+    s, ds, start = 0.0, CONTINUE_STEP, qa
+    inner = {**opts, "max_iter": min(int(opts.get("max_iter", 100)), CONTINUE_ITER),
+             "max_restarts": 0}
+    while ds >= CONTINUE_MIN_STEP:
+        s1 = min(1.0, s + ds)
+        try:
+            eq = solve(Fa + s1 * (F - Fa), start, **(opts if s1 >= 1.0 else inner))
+        except SolverError:
+            eq = None
+        if eq is not None and eq.converged:
+            if s1 >= 1.0:
+                return eq
+            s, start, ds = s1, np.asarray(eq.secondary, float), 1.5 * ds
+        else:
+            ds *= 0.5
+    return None
 
 
 def _over_budget(limit: int | None, w_start: int, it: int) -> str | None:
@@ -975,6 +1085,13 @@ def _equilibrate_loop(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, qs:
         cost = float(np.sum(np.abs(s_ * xn + o_) ** st.exponent))
         ok_now = (eq_ok and worst <= 1.0
                   and float(np.max(np.abs(rp), initial=0.0)) <= st.residual_tol)
+        if _log.isEnabledFor(logging.DEBUG):
+            top = np.argsort(-np.abs(xn[:nm] - x[:nm]))[:3]
+            _log.debug("equilibrate %d: secondary %.3g x tol, primary %.3g, knee %s, proposal "
+                       "%.3g (%s), cost %.6g, relax %.3g, %d evaluations", it, worst,
+                       float(np.max(np.abs(rp), initial=0.0)), eq_ok, da,
+                       ", ".join(f"{som.muscle_names[j]} {x[j]:.3f}->{xn[j]:.3f}" for j in top),
+                       cost, relax, work.now() - w_start)
         if ok_now and qp_ok and da < st.tol_activation:  # da: the QP's full proposal
             converged, reason = True, "converged"
             best = (key, qs, x, F, rp, rs, cost)

@@ -48,6 +48,7 @@ __all__ = [
     "SOResult",
     "read_reserve_actuators",
     "coordinate_reserves",
+    "declared_activation_floor",
     "so_model",
     "frame_matrices",
     "solve_frame",
@@ -398,6 +399,27 @@ def _muscle_params(meta_muscles: Sequence[dict[str, Any]]) -> Any:
                             max_contraction_velocity=m.get("max_contraction_velocity", 10.0))
             for m in meta_muscles]
     return params_from_osim(objs)
+
+
+def declared_activation_floor(osim_path: str | Path) -> float:
+    """The lowest activation the muscles of an OpenSim model may take, as the model declares
+    it: per muscle the larger of ``min_control`` (the actuator's control bound, which COMAK
+    and OpenSim's optimisers take as the activation's lower bound) and ``minimum_activation``
+    (the floor Millard2012EquilibriumMuscle and Thelen2003Muscle clamp activation to); the
+    smallest over the muscles (0 where a muscle declares neither). lenhart2015.osim declares
+    minimum_activation 0.01 on all 44 muscles, DM.osim min_control 0.01. For
+    ``SOSettings.min_activation``."""
+    from readysim_mj.io.osim import read_osim
+
+    muscles = read_osim(osim_path).muscles
+    if not muscles:
+        raise ModelError(f"{osim_path}: no muscles, so no activation floor to read")
+    floors = []
+    for m in muscles:
+        vals = [float(m.params[k]) for k in ("min_control", "minimum_activation")
+                if isinstance(m.params.get(k), int | float) and not isinstance(m.params.get(k), bool)]
+        floors.append(max([0.0, *vals]))
+    return float(min(floors))
 
 
 def so_model(pkg: Any, reserves: Sequence[Reserve] | None = None,
