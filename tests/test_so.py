@@ -336,3 +336,36 @@ def test_min_activation_bounds_the_antagonist_and_is_checked() -> None:
                        for f in dataclasses.fields(SOSettings) if f.name != "min_activation"], frozen=True)
     assert _digest(before()) == _digest(SOSettings())
     assert _digest(before()) != _digest(SOSettings(min_activation=0.01))
+
+
+def _osim_muscles(tmp_path: Path, muscles: list[tuple[str, str]]) -> Path:
+    """An .osim holding only muscles (kind, extra properties), each a two-point path on ground."""
+    pts = ("<PathPoint name='a'><socket_parent_frame>/ground</socket_parent_frame><location>0 0 0"
+           "</location></PathPoint><PathPoint name='b'><socket_parent_frame>/ground"
+           "</socket_parent_frame><location>0 0.1 0</location></PathPoint>")
+    body = "".join(f"<{kind} name='m{i}'>{props}<GeometryPath name='geometrypath'><PathPointSet>"
+                   f"<objects>{pts}</objects></PathPointSet></GeometryPath></{kind}>"
+                   for i, (kind, props) in enumerate(muscles))
+    p = tmp_path / "muscles.osim"
+    p.write_text("<?xml version='1.0' encoding='UTF-8' ?><OpenSimDocument Version='40000'>"
+                 f"<Model name='t'><ForceSet name='forceset'><objects>{body}</objects></ForceSet>"
+                 "</Model></OpenSimDocument>")
+    return p
+
+
+def test_declared_activation_floor_reads_the_model(tmp_path: Path) -> None:
+    from readysim_mj.errors import ModelError
+    from readysim_mj.so import declared_activation_floor
+
+    # per muscle the larger of min_control and minimum_activation, the smallest over muscles
+    p = _osim_muscles(tmp_path, [
+        ("Millard2012EquilibriumMuscle", "<minimum_activation>0.02</minimum_activation>"),
+        ("Thelen2003Muscle", "<min_control>0.05</min_control><minimum_activation>0.01</minimum_activation>")])
+    assert declared_activation_floor(p) == pytest.approx(0.02)
+    p = _osim_muscles(tmp_path, [
+        ("Millard2012EquilibriumMuscle", "<minimum_activation>0.02</minimum_activation>"),
+        ("Millard2012EquilibriumMuscle", "")])
+    assert declared_activation_floor(p) == 0.0  # one muscle declares none
+    p = _osim_muscles(tmp_path, [])
+    with pytest.raises(ModelError, match="no muscles"):
+        declared_activation_floor(p)

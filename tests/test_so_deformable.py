@@ -735,3 +735,52 @@ def test_in_memory_strength_edit_reaches_the_workers(tmp_path: Path) -> None:
     for e, m, b in zip(edited.results, memory.results, base.results, strict=True):
         np.testing.assert_allclose(e["activation"], m["activation"], atol=1e-6)
         assert float(np.max(e["activation"])) < 0.75 * float(np.max(b["activation"]))
+
+
+class _Eq:
+    """The two fields of an Equilibrium that the load continuation reads."""
+
+    def __init__(self, converged: bool, secondary: np.ndarray) -> None:
+        self.converged, self.secondary = converged, secondary
+
+
+def _basin_solver(reach: float, limit: float = np.inf):
+    """A knee solve in miniature: the equilibrium under tension F is q = F, found only from a
+    start within ``reach`` of it and only for F <= limit; counts its calls."""
+    calls = []
+
+    def solve(F: np.ndarray, start: np.ndarray, **opts) -> _Eq:
+        calls.append((float(F[0]), opts.get("max_iter")))
+        ok = abs(float(start[0]) - float(F[0])) < reach and float(F[0]) <= limit
+        return _Eq(ok, np.array([float(F[0]) if ok else float(start[0])]))
+
+    return solve, calls
+
+
+def test_load_continuation_reaches_an_equilibrium_a_direct_solve_misses() -> None:
+    from readysim_mj.so import deformable as D
+
+    solve, calls = _basin_solver(reach=0.3)
+    assert not solve(np.array([1.0]), np.array([0.0])).converged  # the direct solve misses
+    eq = D._continued(solve, np.array([0.0]), np.array([0.0]), np.array([1.0]), {"max_iter": 100})
+    assert eq is not None and eq.converged and eq.secondary[0] == pytest.approx(1.0)
+    # the intermediate solves are capped, the last one runs with the caller's options
+    assert calls[-1] == (1.0, 100) and all(it == D.CONTINUE_ITER for _, it in calls[1:-1])
+    # an equilibrium that ends on the way is no result: None, not the last intermediate one
+    solve, calls = _basin_solver(reach=0.3, limit=0.6)
+    assert D._continued(solve, np.array([0.0]), np.array([0.0]), np.array([1.0]), {}) is None
+    assert max(f for f, _ in calls) <= 1.0
+
+
+def test_anchors_offer_the_nearest_the_first_and_never_the_same_tensions() -> None:
+    from readysim_mj.so import deformable as D
+
+    a = D._Anchors()
+    assert a.starts(np.zeros(2)) == []
+    for k in range(D.ANCHORS_KEPT + 3):
+        a.add(np.array([float(k), 0.0]), np.array([10.0 * k]))
+    assert len(a.items) == D.ANCHORS_KEPT and a.items[0][1][0] == 0.0  # the first stays
+    starts = a.starts(np.array([D.ANCHORS_KEPT + 1.6, 0.0]))
+    assert [s[0][0] for s in starts] == [float(D.ANCHORS_KEPT + 2), 0.0][:D.CONTINUE_TRIES]
+    same = a.starts(np.array([float(D.ANCHORS_KEPT + 2), 0.0]))  # the nearest is the target
+    assert all(float(np.max(np.abs(s[0] - [D.ANCHORS_KEPT + 2, 0.0]))) > 0 for s in same)
