@@ -61,6 +61,16 @@ converged frame before it. In ``validate so-healthy`` (75 s budget, 2 workers) t
 cold 1.705 s converged all 8 frames 1.705-1.845 s (1.4-155 s CPU each; PF 0.004-0.31 BW, TF
 2.3-3.2 BW), so all 34 stance frames converged (6 of them by backward passes).
 
+An activation floor (``SOSettings.min_activation``; ``validate so-healthy`` takes the 0.01
+lenhart2015.osim declares) keeps the patella seated: with the quadriceps off nothing holds it
+in the trochlea, the knee's only equilibrium has it rolled off (lenhart2015 overground_17 at
+1.305-1.325 s: pf_flex 1.1-1.3 rad, 0.2 rad seated), and from there no knee solve under a
+small quadriceps force converged, so the QP's activations oscillated between the two branches
+(proposals 0.006-0.09, the vasti off and on): with no floor 29 of the 34 stance frames
+converged in 70 minutes on 2 cores, with 0.01 all 34 in the warm chain alone, in 112 s
+(measured). A knee solve inside a frame that does not converge (or raises) is continued in
+the load from the frame's converged equilibria (``_settle``, ``CONTINUATION``).
+
 Method 'equilibrate' (``solve_frame_deformable(..., method="equilibrate")``): the
 secondary coordinates are always the knee solver's equilibrium
 (:func:`readysim_mj.knee.equilibrium.solve_secondary`, analytic contact stiffness, 0.1 N /

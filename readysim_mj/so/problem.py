@@ -170,21 +170,23 @@ class SOSettings:
     budget that binds cuts the stage at the same iterate whatever the executor or the
     machine's load (a CPU-time budget made a 2-worker pool differ from the serial run:
     measured on DM og3, ``bench so``). 20,000 evaluations: about 75-110 s of CPU on
-    lenhart2015 (its knee solve makes 180-273 evaluations per CPU second here), the CPU budget
-    ``validate so-healthy`` converged 34 of 34 frames with before (a run whose cuts fell where
-    that machine's load put them); with 20,000 it converges 29 of 34 (not the heel-strike
-    frames 1.265-1.325 s and 1.725 s; the chain's first frames there used 40,000-62,000
-    evaluations; measured); about 150 s on DM (85-145 a second: its implant meshes' elastic
+    lenhart2015 (its knee solve makes 180-273 evaluations per CPU second here); ``validate
+    so-healthy`` with the activation floor lenhart2015.osim declares (0.01) converges 34 of 34
+    frames without it binding (at most a few thousand evaluations a frame; with no floor, 29 of
+    34, the heel-strike frames' chain running out at 40,000-62,000; measured); about 150 s on DM (85-145 a second: its implant meshes' elastic
     foundation is slower), where og3's bench frames need at most 12,491 in all (measured
     without a budget); chunk: consecutive deformable frames per warm-started chain, the unit a
     worker takes (None: ``readysim_mj.parallel.DEFAULT_CHUNK``); the results depend on it (a
     chain's first frame starts cold), never on the executor or the worker count.
 
     min_activation: the activations' lower bound (muscle tone; 0 by default, as OpenSim's SO).
-    The implant knee (DM) needs a little: its dome patella has no flexion stiffness of its own,
-    so a frame with the quadriceps off leaves the patella free to flip (measured at 3 deg knee
-    flexion with gravity: pf_flex settles at 1.05 rad with the quadriceps off, at 0.14-0.18 rad
-    with 0.5, 2 or 5 % of their F0; see ``readysim_mj.so.etibia.DEFORMABLE_MIN_ACTIVATION``)."""
+    ``declared_activation_floor`` reads the one a model declares (lenhart2015.osim and DM.osim:
+    0.01, the Millard muscles' minimum_activation, DM's min_control). A deformable knee needs
+    it: with the quadriceps off nothing holds the patella in the trochlea, so it rolls off
+    (measured on DM at 3 deg knee flexion with gravity: pf_flex settles at 1.05 rad with the
+    quadriceps off, at 0.14-0.18 rad with 0.5, 2 or 5 % of their F0, see
+    ``readysim_mj.so.etibia.DEFORMABLE_MIN_ACTIVATION``; on lenhart2015 overground_17 at
+    1.305-1.325 s, pf_flex 1.1-1.3 rad with the vasti off, 0.17-0.23 rad with them at 0.5-9 %)."""
 
     cost: str = "activation"
     exponent: float = 2.0
