@@ -481,7 +481,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="deformable: frames per warm-started chain, the unit a worker takes "
                          "(default 32; the results depend on it, not on the workers)")
     po.add_argument("--min-activation", type=float, default=0.0, metavar="A",
-                    help="lower bound of the activations (muscle tone; default 0)")
+                    help="lower bound of the activations (muscle tone; default 0). A deformable "
+                         "knee wants the floor its .osim declares (lenhart2015, DM: 0.01): with "
+                         "the quadriceps off the patella is held by nothing and rolls off")
     po.add_argument("--resume", action="store_true",
                     help="deformable: continue a killed run from its per-frame checkpoints")
     po.add_argument("-o", "--out", required=True, help="output folder")

@@ -229,6 +229,9 @@ def test_so_healthy_quick(shared_data: Path) -> None:
     assert m["frames"] == 4
     assert 1.0 < m["tf_median_bw_all_frames"] < 8.0 and m["pf_peak_bw_all_frames"] >= 0.0
     assert m["ligament_total_peak_n"] > 0.0
+    # the activation floor lenhart2015.osim declares, with which every frame converges
+    assert m["min_activation"] == pytest.approx(0.01) and m["converged_fraction"] == 1.0
+    assert m["primary_residual_max"] <= 1.0 and m["secondary_residual_max"] <= 0.1
 
 
 @pytest.mark.slow
@@ -785,15 +788,3 @@ def test_anchors_offer_the_nearest_the_first_and_never_the_same_tensions() -> No
     same = a.starts(np.array([float(D.ANCHORS_KEPT + 2), 0.0]))  # the nearest is the target
     assert all(float(np.max(np.abs(s[0] - [D.ANCHORS_KEPT + 2, 0.0]))) > 0 for s in same)
 
-
-@pytest.mark.slow
-def test_so_healthy_quick_takes_the_declared_floor_and_converges(shared_data: Path) -> None:
-    """The reduced so-healthy (4 stance frames of lenhart2015 overground_17) runs with the
-    activation floor lenhart2015.osim declares and converges every frame."""
-    from readysim_mj.checks import CheckContext, run_check
-
-    doc = run_check("validate", "so-healthy", CheckContext(shared_data, {}, quick=True))
-    m = doc["metrics"]
-    assert m["min_activation"] == pytest.approx(0.01)
-    assert m["frames"] == 4 and m["converged_fraction"] == 1.0
-    assert m["primary_residual_max"] <= 1.0 and m["secondary_residual_max"] <= 0.1
