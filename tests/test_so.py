@@ -365,7 +365,11 @@ def test_declared_activation_floor_reads_the_model(tmp_path: Path) -> None:
     p = _osim_muscles(tmp_path, [
         ("Millard2012EquilibriumMuscle", "<minimum_activation>0.02</minimum_activation>"),
         ("Millard2012EquilibriumMuscle", "")])
-    assert declared_activation_floor(p) == 0.0  # one muscle declares none
+    assert declared_activation_floor(p) == pytest.approx(0.01)  # OpenSim's default
+    p = _osim_muscles(tmp_path, [
+        ("Millard2012EquilibriumMuscle", "<minimum_activation>0.02</minimum_activation>"),
+        ("DeGrooteFregly2016Muscle", "")])
+    assert declared_activation_floor(p) == 0.0  # a muscle type with no activation floor
     p = _osim_muscles(tmp_path, [])
     with pytest.raises(ModelError, match="no muscles"):
         declared_activation_floor(p)

@@ -740,51 +740,113 @@ def test_in_memory_strength_edit_reaches_the_workers(tmp_path: Path) -> None:
         assert float(np.max(e["activation"])) < 0.75 * float(np.max(b["activation"]))
 
 
+
 class _Eq:
-    """The two fields of an Equilibrium that the load continuation reads."""
+    """The fields of an Equilibrium that the load continuation reads."""
 
     def __init__(self, converged: bool, secondary: np.ndarray) -> None:
         self.converged, self.secondary = converged, secondary
 
 
-def _basin_solver(reach: float, limit: float = np.inf):
+def _basin(reach: float = 0.3, limit: float = np.inf, calls: list | None = None):
     """A knee solve in miniature: the equilibrium under tension F is q = F, found only from a
-    start within ``reach`` of it and only for F <= limit; counts its calls."""
-    calls = []
+    start within ``reach`` of it; above ``limit`` the joint 'pulls apart' (SolverError)."""
+    from readysim_mj.errors import SolverError
 
-    def solve(F: np.ndarray, start: np.ndarray, **opts) -> _Eq:
-        calls.append((float(F[0]), opts.get("max_iter")))
-        ok = abs(float(start[0]) - float(F[0])) < reach and float(F[0]) <= limit
-        return _Eq(ok, np.array([float(F[0]) if ok else float(start[0])]))
+    def solve(F: float, start: np.ndarray, **opts) -> _Eq:
+        if calls is not None:
+            calls.append((float(F), opts.get("max_iter")))
+        if F > limit:
+            raise SolverError("pulled apart")
+        ok = abs(float(np.asarray(start)[0]) - F) < reach
+        return _Eq(ok, np.array([F if ok else float(np.asarray(start)[0])]))
 
-    return solve, calls
+    return solve
 
 
-def test_load_continuation_reaches_an_equilibrium_a_direct_solve_misses() -> None:
+def test_solve_continued_reaches_what_a_direct_solve_misses_and_stops_where_the_branch_ends() -> None:
+    from readysim_mj.knee.equilibrium import solve_continued
+
+    solve = _basin()
+    assert not solve(1.0, np.array([0.0])).converged  # the direct solve misses
+    calls: list = []
+    solve = _basin(calls=calls)
+    eq = solve_continued(lambda s, x, last: solve(s, x, max_iter=None if last else 5), np.array([0.0]))
+    assert eq is not None and eq.converged and eq.secondary[0] == pytest.approx(1.0)
+    assert calls[-1] == (1.0, None) and all(it == 5 for _, it in calls[:-1])
+    # past 0.6 the branch ends (raises): no result, and it gave up by halving the step
+    calls.clear()
+    solve = _basin(limit=0.6, calls=calls)
+    assert solve_continued(lambda s, x, last: solve(s, x), np.array([0.0]), min_step=0.01) is None
+    assert max(f for f, _ in calls if f <= 0.6) > 0.55  # it crept up to the branch's end
+
+
+def _fake_dm(n_muscles: int = 1):
+    from types import SimpleNamespace
+
+    st = SOSettings(mode="deformable")
+    som = SimpleNamespace(settings=st, muscle_names=tuple(f"m{k}" for k in range(n_muscles)),
+                          idm=SimpleNamespace(coordinates=("q_s",)))
+    return SimpleNamespace(som=som, sec=np.array([0]), pkg=None, lower=np.array([-10.0]),
+                           upper=np.array([10.0]))
+
+
+def test_settle_continues_a_failed_knee_solve_from_the_frames_equilibria(monkeypatch) -> None:
+    import readysim_mj.knee.equilibrium as eqm
+    from readysim_mj.errors import SolverError
     from readysim_mj.so import deformable as D
 
-    solve, calls = _basin_solver(reach=0.3)
-    assert not solve(np.array([1.0]), np.array([0.0])).converged  # the direct solve misses
-    eq = D._continued(solve, np.array([0.0]), np.array([0.0]), np.array([1.0]), {"max_iter": 100})
-    assert eq is not None and eq.converged and eq.secondary[0] == pytest.approx(1.0)
-    # the intermediate solves are capped, the last one runs with the caller's options
-    assert calls[-1] == (1.0, 100) and all(it == D.CONTINUE_ITER for _, it in calls[1:-1])
-    # an equilibrium that ends on the way is no result: None, not the last intermediate one
-    solve, calls = _basin_solver(reach=0.3, limit=0.6)
-    assert D._continued(solve, np.array([0.0]), np.array([0.0]), np.array([1.0]), {}) is None
-    assert max(f for f, _ in calls) <= 1.0
+    calls: list = []
+    basin = _basin(limit=5.0, calls=calls)
+    monkeypatch.setattr(eqm, "solve_secondary", lambda pkg, q, loads, init, **o: basin(
+        loads.muscle_forces["m0"], init, **o))
+    dm, q, extra = _fake_dm(), np.zeros(1), np.zeros(1)
+    # outside a frame: the plain solve
+    assert not D._settle(dm, q, extra, np.array([1.0]), np.array([0.0])).converged
+    anchors = D._Anchors()
+    token = D._FRAME_ANCHORS.set(anchors)
+    try:
+        assert D._settle(dm, q, extra, np.array([0.0]), np.array([0.0])).converged  # an anchor
+        eq = D._settle(dm, q, extra, np.array([1.0]), np.array([0.0]))
+        assert eq.converged and eq.secondary[0] == pytest.approx(1.0) and anchors.stats == [1, 1]
+        assert len(anchors.items) == 2
+        # a capped solve (an approximate equilibrium serves) and CONTINUATION off: no continuation
+        assert not D._settle(dm, q, extra, np.array([3.0]), np.array([0.0]), max_iter=3).converged
+        monkeypatch.setattr(D, "CONTINUATION", False)
+        assert not D._settle(dm, q, extra, np.array([3.0]), np.array([0.0])).converged
+        monkeypatch.setattr(D, "CONTINUATION", True)
+        assert anchors.stats == [1, 1]
+        # a direct solve that raises is continued; where the continuation fails too, its error
+        with pytest.raises(SolverError, match="pulled apart"):
+            D._settle(dm, q, extra, np.array([6.0]), np.array([0.0]))
+        tried = anchors.stats[0]
+        assert tried >= 1 and anchors.stats[1] == 1
+        # the same failed continuation is not run again
+        with pytest.raises(SolverError):
+            D._settle(dm, q, extra, np.array([6.0]), np.array([0.0]))
+        assert anchors.stats[0] == tried
+    finally:
+        D._FRAME_ANCHORS.reset(token)
 
 
-def test_anchors_offer_the_nearest_the_first_and_never_the_same_tensions() -> None:
+def test_anchors_order_and_the_frame_resets_them() -> None:
     from readysim_mj.so import deformable as D
 
     a = D._Anchors()
     assert a.starts(np.zeros(2)) == []
     for k in range(D.ANCHORS_KEPT + 3):
         a.add(np.array([float(k), 0.0]), np.array([10.0 * k]))
-    assert len(a.items) == D.ANCHORS_KEPT and a.items[0][1][0] == 0.0  # the first stays
-    starts = a.starts(np.array([D.ANCHORS_KEPT + 1.6, 0.0]))
-    assert [s[0][0] for s in starts] == [float(D.ANCHORS_KEPT + 2), 0.0][:D.CONTINUE_TRIES]
-    same = a.starts(np.array([float(D.ANCHORS_KEPT + 2), 0.0]))  # the nearest is the target
-    assert all(float(np.max(np.abs(s[0] - [D.ANCHORS_KEPT + 2, 0.0]))) > 0 for s in same)
-
+    a.add(np.array([1.0, 0.0]), np.array([99.0]))  # a known load: kept once
+    assert len(a.items) == D.ANCHORS_KEPT and a.items[0][2][0] == 0.0  # the first stays
+    target = np.array([D.ANCHORS_KEPT + 1.6, 0.0])
+    starts = a.starts(target)
+    assert [st[1][0] for st in starts] == [float(D.ANCHORS_KEPT + 2), 0.0][:D.CONTINUE_TRIES]
+    a.mark(starts[0], target, False)  # tried: not offered again towards the same tensions
+    assert all(st is not starts[0] for st in a.starts(target))
+    assert any(st is starts[0] for st in a.starts(target + 1.0))
+    a.stats[0] = D.MAX_CONTINUATIONS  # the frame's continuations spent
+    assert a.starts(target + 1.0) == []
+    # a frame that raises leaves no anchors behind
+    with pytest.raises(ReadySimError, match="deformable method"):
+        D.solve_frame_deformable(None, np.zeros(1), np.zeros(1), np.zeros(1), method="bogus")
+    assert D._FRAME_ANCHORS.get() is None

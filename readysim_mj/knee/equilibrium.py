@@ -95,6 +95,7 @@ __all__ = [
     "secondary_names",
     "without_ligaments",
     "settle_by_simulation",
+    "solve_continued",
     "evaluate_residual",
 ]
 
@@ -1343,6 +1344,34 @@ class SimulationSettle:
     steps: int
     sim_time: float
     wall_s: float
+
+
+def solve_continued(solve_at: Any, start: np.ndarray, *, step: float = 0.25,
+                    min_step: float = 1.0 / 32, grow: float = 1.5) -> Equilibrium | None:
+    """Load continuation: ``solve_at(s, init, last)`` solves the equilibrium at the homotopy
+    parameter s in (0, 1] (s = 1: the target loads; ``last`` True for that final solve, whose
+    options the caller may keep stricter) from ``init``; s rises from 0 in steps of ``step``,
+    grown by ``grow`` after a converged solve and halved after a failed one (or a ReadySimError,
+    e.g. a coordinate pulled to its range limit), each solve started at the last converged
+    one's secondary coordinates (``start`` at s = 0, the state the caller knows to be in
+    equilibrium there). Returns the converged Equilibrium at s = 1, or None once the step falls
+    below ``min_step``: where the equilibrium branch the start lies on ends, no result."""
+    from readysim_mj.errors import ReadySimError
+
+    s, ds, x = 0.0, float(step), np.asarray(start, float)
+    while ds >= min_step:
+        s1 = min(1.0, s + ds)
+        try:
+            eq = solve_at(s1, x, s1 >= 1.0)
+        except ReadySimError:
+            eq = None
+        if eq is not None and eq.converged:
+            if s1 >= 1.0:
+                return eq
+            s, x, ds = s1, np.asarray(eq.secondary, float), grow * ds
+        else:
+            ds *= 0.5
+    return None
 
 
 def settle_by_simulation(

@@ -245,12 +245,16 @@ REDUCED_CALM = 3  # reduced: this many consecutive SLSQP steps with activations 
 #   knee solves' tolerance keeps out of reach: 40 iterations at 3e-4 N m, steps <= 5e-5)
 BACKWARD = True  # deformable_frames: unconverged frames retried warm from a converged successor
 RESTART = True  # deformable_frames: runs of unconverged frames re-solved in a chain from a cold start
+FRAME_REVISION = 2  # the frame algorithm's revision, in the checkpoints' fingerprint: raised
+#   when a change moves results (2: the knee solves' load continuation), so that --resume refuses
+#   a folder of frames an earlier algorithm computed instead of chaining on from them
 CONTINUATION = True  # _settle: a failed knee solve is continued in the load from the frame's anchors
 ANCHORS_KEPT = 8  # _settle: converged knee equilibria a frame keeps as continuation starts
 CONTINUE_TRIES = 2  # _settle: anchors a failed knee solve is continued from
-CONTINUE_STEP = 0.25  # _continued: first step of the load parameter
-CONTINUE_MIN_STEP = 1.0 / 32  # _continued: the step below which a continuation gives up
-CONTINUE_ITER = 30  # _continued: iteration cap of an intermediate solve
+CONTINUE_STEP = 0.25  # _settle: first step of the continuation's load parameter
+CONTINUE_MIN_STEP = 1.0 / 32  # _settle: the step below which a continuation gives up
+CONTINUE_ITER = 30  # _settle: iteration cap of a continuation's intermediate solve
+MAX_CONTINUATIONS = 12  # _settle: continuations per frame (all its starts together)
 CONDENSE = True  # equilibrate: the QP's secondary rows eliminated through K_ss (see module docs)
 
 
@@ -553,17 +557,19 @@ def solve_frame_deformable(dm: DeformableModel, q: np.ndarray, qdot: np.ndarray,
     with slacks sigma on the secondary rows (weight ``SLACK_WEIGHT``, so the QP is always
     feasible) and a small cost on dq; a step whose actual residual is not smaller is refused
     and the trust region shrunk."""
-    token = _FRAME_ANCHORS.set(_Anchors())  # this frame's knee equilibria (``_settle``)
+    stats = [0, 0]  # the frame's knee-solve continuations (``_settle``): run, converged
+    token = _FRAME_ANCHORS.set(_Anchors(stats))
     try:
-        return _solve_frame(dm, q, qdot, tau, warm, data, method)
+        return _solve_frame(dm, q, qdot, tau, warm, data, method, stats)
     finally:
         _FRAME_ANCHORS.reset(token)
 
 
 def _solve_frame(dm: DeformableModel, q: np.ndarray, qdot: np.ndarray, tau: np.ndarray,
                  warm: Mapping[str, np.ndarray] | None, data: Any | None,
-                 method: str | None) -> dict[str, np.ndarray]:
-    """:func:`solve_frame_deformable`'s body, with the frame's anchors set."""
+                 method: str | None, stats: list[int]) -> dict[str, np.ndarray]:
+    """:func:`solve_frame_deformable`'s body, with the frame's anchors set; each start gets
+    anchors of its own (``_settle``), the continuation counts ``stats`` shared."""
     from readysim_mj.so.inverse_dynamics import map_state
     from readysim_mj.so.problem import frame_matrices
 
@@ -645,21 +651,28 @@ def _solve_frame(dm: DeformableModel, q: np.ndarray, qdot: np.ndarray, tau: np.n
                                     cost_)
         converged_, reason_ = _pinned_check(rp_, prim_all, free, st.residual_tol, converged_, reason_)
         report = static.report()  # state(qs_) left the knee solver's data at the solution
-        return _frame_result(dm_all, x_, F_, qs_, report, rp_, rs_, converged_, reason_, it_,
-                             _time.perf_counter() - t0, _time.process_time() - c0,
-                             work.now() - w0, whole, cost_)
+        out = _frame_result(dm_all, x_, F_, qs_, report, rp_, rs_, converged_, reason_, it_,
+                            _time.perf_counter() - t0, _time.process_time() - c0,
+                            work.now() - w0, whole, cost_)
+        out["continuations"] = np.array(stats, np.int64)  # knee solves continued, converged
+        return out
 
     if method in ("equilibrate", "trust", "reduced", "polished"):
         loop = {"equilibrate": _equilibrate_loop, "trust": _trust_loop,
                 "reduced": _reduced_loop, "polished": _polished_loop}[method]
 
         def attempt(qs0: np.ndarray, x0: np.ndarray, warm_: bool) -> tuple:
+            # a start continues knee solves from its own equilibria only: a cold start is
+            # there to leave the warm one's branch
+            tok = _FRAME_ANCHORS.set(_Anchors(stats))
             try:
                 return loop(dm, q, extra, qs0, x0, state, residual, static, warm_, tensions)
             except (SolverError, ReadySimError, np.linalg.LinAlgError) as e:
                 F0, rp0, rs0 = residual(state(qs0), x0)
                 return (qs0, x0, F0, rp0, rs0, False, f"{type(e).__name__}: {e}", 0,
                         float("nan"))
+            finally:
+                _FRAME_ANCHORS.reset(tok)
 
         out = attempt(qs, x, usable)
         lean = _reserve_lean(state(out[0]), out[1], nm, prim) if usable and not TWO_STARTS else 0.0
@@ -914,29 +927,46 @@ def _fd_stiffness(dm: DeformableModel, static: _Static, qs: np.ndarray, extra: n
 
 
 class _Anchors:
-    """The knee equilibria a frame has converged so far (muscle tensions, secondary coordinates),
-    the starts of ``_settle``'s load continuation; set for the duration of one frame
-    (``_FRAME_ANCHORS``, per thread: a Dask worker's threads keep their own)."""
+    """The knee equilibria one start of a frame has converged so far (serial number, muscle
+    tensions, secondary coordinates), the starts of ``_settle``'s load continuation, with the
+    continuations already tried (none is repeated) and the frame's counts in ``stats``
+    ([continued, of which converged], shared by the frame's starts). Set for one start of one
+    frame (``_FRAME_ANCHORS``, per thread: a Dask worker's threads keep their own)."""
 
-    def __init__(self) -> None:
-        self.items: list[tuple[np.ndarray, np.ndarray]] = []
+    def __init__(self, stats: list[int] | None = None) -> None:
+        self.items: list[tuple[int, np.ndarray, np.ndarray]] = []
+        self.tried: set[tuple[int, bytes]] = set()
+        self.stats = [0, 0] if stats is None else stats
+        self._serial = 0
 
     def add(self, F: np.ndarray, qs: np.ndarray) -> None:
-        self.items.append((np.asarray(F, float).copy(), np.asarray(qs, float).copy()))
+        F = np.asarray(F, float)
+        if any(np.array_equal(F, a[1]) for a in self.items):
+            return  # a known load: its first equilibrium stays
+        self.items.append((self._serial, F.copy(), np.asarray(qs, float).copy()))
+        self._serial += 1
         if len(self.items) > ANCHORS_KEPT:
-            del self.items[1]  # the frame's first equilibrium stays (its start's seat)
+            del self.items[1]  # the start's first equilibrium stays (its seat)
 
-    def starts(self, F: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
-        """Anchors to continue from, best first: the one nearest in tension (max |dF|), the
-        frame's first, the latest; at most ``CONTINUE_TRIES``, none with the same tensions."""
-        if not self.items:
+    def starts(self, F: np.ndarray) -> list[tuple[int, np.ndarray, np.ndarray]]:
+        """Anchors to continue from towards tensions F, best first: the one nearest in tension
+        (max |dF|), the start's first, the latest; at most ``CONTINUE_TRIES``, none already
+        tried towards these very tensions, and none once the frame has run
+        ``MAX_CONTINUATIONS``."""
+        F = np.asarray(F, float)
+        if not self.items or self.stats[0] >= MAX_CONTINUATIONS:
             return []
-        near = min(self.items, key=lambda a: float(np.max(np.abs(a[0] - F), initial=0.0)))
-        out: list[tuple[np.ndarray, np.ndarray]] = []
+        near = min(self.items, key=lambda a: float(np.max(np.abs(a[1] - F), initial=0.0)))
+        out: list[tuple[int, np.ndarray, np.ndarray]] = []
         for a in (near, self.items[0], self.items[-1]):
-            if all(a is not b for b in out) and float(np.max(np.abs(a[0] - F), initial=0.0)) > 0:
+            if all(a[0] != b[0] for b in out) and (a[0], F.tobytes()) not in self.tried:
                 out.append(a)
         return out[:CONTINUE_TRIES]
+
+    def mark(self, a: tuple[int, np.ndarray, np.ndarray], F: np.ndarray, converged: bool) -> None:
+        self.tried.add((a[0], np.asarray(F, float).tobytes()))
+        self.stats[0] += 1
+        self.stats[1] += int(converged)
 
 
 _FRAME_ANCHORS: contextvars.ContextVar[_Anchors | None] = contextvars.ContextVar(
@@ -949,17 +979,19 @@ def _settle(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, F: np.ndarray
     the muscle tensions F and the frame's inertial/external share (coordinate forces -extra on
     the secondary rows): :func:`readysim_mj.knee.equilibrium.solve_secondary`.
 
-    Inside a frame (``_FRAME_ANCHORS`` set) a solve that does not converge from ``init`` (or
-    raises SolverError) is continued in the load from the frame's converged equilibria
-    (``_Anchors.starts``): the tensions moved from an anchor's to F in steps, each solve
-    started at the last one's solution (``_continued``). The knee's equilibrium is not unique
-    where a muscle is slack, and the solver's path from a far start decides which it finds:
-    measured on lenhart2015 overground_17 at 1.325 s, with the vasti at 0.01-0.04 activation
-    every direct solve stalled (residual 63-296 x tol) with the patella rolled to pf_flex
-    0.8-1.1 rad, including from the seat of the next frame, while the continuation from
-    the vasti at 0.09 (converged, pf_flex 0.21 rad) converged at every level down to 0.005
-    in 3-4 iterations each (pf_flex 0.17-0.23 rad)."""
-    from readysim_mj.knee.equilibrium import Loads, solve_secondary
+    Inside a frame (``_FRAME_ANCHORS`` set, ``CONTINUATION`` on) a full solve (the caller did
+    not cap ``max_iter``: a capped solve only needs an approximate equilibrium) that does not
+    converge from ``init``, or raises SolverError, is continued in the load from the start's
+    converged equilibria (``_Anchors.starts``): the tensions moved from an anchor's to F by
+    :func:`readysim_mj.knee.equilibrium.solve_continued`. The knee's equilibrium is not
+    unique where a muscle is slack, and the solver's path from a far start decides which it
+    finds: measured on lenhart2015 overground_17 at 1.325 s (no activation floor), with the
+    vasti at 0.01-0.04 activation every direct solve stalled (residual 63-296 x tol) with the
+    patella rolled to pf_flex 0.8-1.1 rad, including from the seat of the next frame, while the
+    continuation from the vasti at 0.09 (converged, pf_flex 0.21 rad) converged at every level
+    down to 0.005 in 3-4 iterations each (pf_flex 0.17-0.23 rad). The frame's status counts
+    the continuations run."""
+    from readysim_mj.knee.equilibrium import Loads, solve_continued, solve_secondary
 
     st = dm.som.settings
     names = dm.som.idm.coordinates
@@ -971,19 +1003,22 @@ def _settle(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, F: np.ndarray
         return solve_secondary(dm.pkg, q, loads, init=np.asarray(start, float), **o)
 
     anchors = _FRAME_ANCHORS.get()
+    if anchors is None or not CONTINUATION or "max_iter" in kw:
+        return solve(F, init, **opts)
     F = np.asarray(F, float)
     error: SolverError | None = None
     try:
         eq = solve(F, init, **opts)
     except SolverError as e:
-        if anchors is None or not anchors.items or not CONTINUATION:
-            raise
         eq, error = None, e
-    if anchors is None or not CONTINUATION:
-        return eq
     if eq is None or not eq.converged:
-        for Fa, qa in anchors.starts(F):
-            got = _continued(solve, Fa, qa, F, opts)
+        inner = {**opts, "max_iter": CONTINUE_ITER, "max_restarts": 0}
+        for a in anchors.starts(F):
+            Fa = a[1]
+            got = solve_continued(
+                lambda s, x, last, Fa=Fa: solve(Fa + s * (F - Fa), x, **(opts if last else inner)),
+                a[2], step=CONTINUE_STEP, min_step=CONTINUE_MIN_STEP)
+            anchors.mark(a, F, got is not None)
             if got is not None:
                 eq = got
                 break
@@ -993,31 +1028,6 @@ def _settle(dm: DeformableModel, q: np.ndarray, extra: np.ndarray, F: np.ndarray
     if eq.converged:
         anchors.add(F, np.clip(np.asarray(eq.secondary, float), dm.lower, dm.upper))
     return eq
-
-
-def _continued(solve: Any, Fa: np.ndarray, qa: np.ndarray, F: np.ndarray,
-               opts: Mapping[str, Any]) -> Any:
-    """The equilibrium under tensions F reached from the anchor (Fa, qa) by load continuation:
-    F(s) = Fa + s (F - Fa), s from 0 to 1 in steps of ``CONTINUE_STEP`` (grown by half after a
-    converged step, halved after a failed one, given up below ``CONTINUE_MIN_STEP``), each
-    solve started at the previous one's solution. Returns the final Equilibrium (converged)
-    or None."""
-    s, ds, start = 0.0, CONTINUE_STEP, qa
-    inner = {**opts, "max_iter": min(int(opts.get("max_iter", 100)), CONTINUE_ITER),
-             "max_restarts": 0}
-    while ds >= CONTINUE_MIN_STEP:
-        s1 = min(1.0, s + ds)
-        try:
-            eq = solve(Fa + s1 * (F - Fa), start, **(opts if s1 >= 1.0 else inner))
-        except SolverError:
-            eq = None
-        if eq is not None and eq.converged:
-            if s1 >= 1.0:
-                return eq
-            s, start, ds = s1, np.asarray(eq.secondary, float), 1.5 * ds
-        else:
-            ds *= 0.5
-    return None
 
 
 def _over_budget(limit: int | None, w_start: int, it: int) -> str | None:
@@ -1572,7 +1582,8 @@ def deformable_task(package_path: str | Path, reserves: Sequence[Any] | None, se
     if muscle_overrides:
         args += ({m: dict(v) for m, v in sorted(muscle_overrides.items())},)
     return FrameTask("readysim_mj.so.deformable:deformable_frame",
-                     "readysim_mj.so.deformable:deformable_init", args, "so-deformable")
+                     "readysim_mj.so.deformable:deformable_init", args,
+                     f"so-deformable-r{FRAME_REVISION}")
 
 
 def deformable_init(package_path: str, reserves: Sequence[Any] | None, settings: Any,

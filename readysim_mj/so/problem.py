@@ -406,11 +406,11 @@ def _muscle_params(meta_muscles: Sequence[dict[str, Any]]) -> Any:
 def declared_activation_floor(osim_path: str | Path) -> float:
     """The lowest activation the muscles of an OpenSim model may take, as the model declares
     it: per muscle the larger of ``min_control`` (the actuator's control bound, which COMAK
-    and OpenSim's optimisers take as the activation's lower bound) and ``minimum_activation``
-    (the floor Millard2012EquilibriumMuscle and Thelen2003Muscle clamp activation to); the
-    smallest over the muscles (0 where a muscle declares neither). lenhart2015.osim declares
-    minimum_activation 0.01 on all 44 muscles, DM.osim min_control 0.01. For
-    ``SOSettings.min_activation``."""
+    takes as the activation's lower bound) and ``minimum_activation`` (the floor the Millard
+    and Thelen muscles clamp activation to: OpenSim's default 0.01 where the file leaves it out,
+    as :func:`readysim_mj.muscles.hill.params_from_osim` reads them; other muscle types have
+    none); the smallest over the muscles. lenhart2015.osim declares minimum_activation 0.01 on
+    all 44 muscles, DM.osim min_control 0.01. For ``SOSettings.min_activation``."""
     from readysim_mj.io.osim import read_osim
 
     muscles = read_osim(osim_path).muscles
@@ -418,10 +418,18 @@ def declared_activation_floor(osim_path: str | Path) -> float:
         raise ModelError(f"{osim_path}: no muscles, so no activation floor to read")
     floors = []
     for m in muscles:
-        vals = [float(m.params[k]) for k in ("min_control", "minimum_activation")
-                if isinstance(m.params.get(k), int | float) and not isinstance(m.params.get(k), bool)]
+        p = dict(m.params)
+        if m.type in _CLAMPED_MUSCLES:
+            p.setdefault("minimum_activation", _CLAMPED_MUSCLES[m.type])
+        vals = [float(p[k]) for k in ("min_control", "minimum_activation")
+                if isinstance(p.get(k), int | float) and not isinstance(p.get(k), bool)]
         floors.append(max([0.0, *vals]))
     return float(min(floors))
+
+
+# muscle types that clamp activation to a minimum_activation property, with OpenSim's default
+_CLAMPED_MUSCLES = {"Millard2012EquilibriumMuscle": 0.01, "Millard2012AccelerationMuscle": 0.01,
+                    "Thelen2003Muscle": 0.01}
 
 
 def so_model(pkg: Any, reserves: Sequence[Reserve] | None = None,
@@ -716,7 +724,10 @@ def _deformable_result(pkg: Any, som: SOModel, kin: Kinematics, id_result: IDRes
             status.append(f"failed: {run.failed.get(i, 'no result')}")
         else:
             conv[i] = bool(r["converged"])
-            status.append(str(r["status"]))
+            cont = np.asarray(r.get("continuations", (0, 0)))  # absent: an older checkpoint
+            status.append(str(r["status"]) + (
+                f" [knee solves continued in the load: {int(cont[1])} of {int(cont[0])} converged]"
+                if int(cont[0]) else ""))
 
     def st(name: str) -> np.ndarray:
         return run.stack(name)
