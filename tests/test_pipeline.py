@@ -535,3 +535,37 @@ def test_knee_loads_carry_the_rigid_reaction(run, tmp_path):
     with pytest.raises(ModelError, match="knee reaction of 3 frames"):
         knee_loads(pkg, kin.time, qpos, show_progress=False,
                    reaction=SimpleNamespace(**{**rx.__dict__, "force": np.zeros((3, 3))}))
+
+
+def test_so_floor_from_the_config_or_the_osim_it_runs(tmp_path):
+    """so.min_activation when given; else deformable mode on an .osim takes the floor the
+    model declares; else 0. A floor of 1 or more is refused with the file and key."""
+    import dataclasses
+
+    from readysim_mj.pipeline.run import so_floor
+
+    cfg = read_config(_write(tmp_path, _config_text()))
+    assert cfg.so.min_activation is None and so_floor(cfg) == (0.0, "")
+    deformable = dataclasses.replace(cfg, so=dataclasses.replace(cfg.so, mode="deformable"))
+    assert so_floor(deformable) == (0.0, "")  # the built-in model: no .osim to read
+    osim = tmp_path / "m.osim"
+    osim.write_text(
+        "<?xml version='1.0' encoding='UTF-8' ?><OpenSimDocument Version='40000'><Model name='t'>"
+        "<ForceSet name='forceset'><objects><Millard2012EquilibriumMuscle name='m'>"
+        "<minimum_activation>0.02</minimum_activation><GeometryPath name='geometrypath'>"
+        "<PathPointSet><objects><PathPoint name='a'><socket_parent_frame>/ground"
+        "</socket_parent_frame><location>0 0 0</location></PathPoint><PathPoint name='b'>"
+        "<socket_parent_frame>/ground</socket_parent_frame><location>0 0.1 0</location>"
+        "</PathPoint></objects></PathPointSet></GeometryPath></Millard2012EquilibriumMuscle>"
+        "</objects></ForceSet></Model></OpenSimDocument>")
+    on_osim = dataclasses.replace(deformable, model=dataclasses.replace(cfg.model, kind="osim", path=osim))
+    floor, why = so_floor(on_osim)
+    assert floor == pytest.approx(0.02) and "m.osim" in why
+    rigid_osim = dataclasses.replace(on_osim, so=cfg.so)
+    assert so_floor(rigid_osim) == (0.0, "")  # rigid: OpenSim's SO bound
+    given = read_config(_write(tmp_path, _config_text().replace("cutoff_hz = 6.0", "cutoff_hz = 6.0\nmin_activation = 0.05")))
+    assert so_floor(given) == (0.05, "so.min_activation")
+    p = _write(tmp_path, _config_text().replace("cutoff_hz = 6.0", "cutoff_hz = 6.0\nmin_activation = 1.5"))
+    with pytest.raises(FormatError) as e:
+        read_config(p)
+    assert str(p) in str(e.value) and "so.min_activation" in str(e.value) and "< 1" in str(e.value)

@@ -57,6 +57,8 @@ Layout (every path relative to the config file; lengths m, mass kg, time s)::
     load_threshold_n = 20.0      # vertical force below which a plate is off; negative: none
     executor = "serial"
     workers = 1
+    min_activation = 0.01        # optional: the activations' floor; left out: in deformable mode
+                                 # the floor an .osim source declares (0 otherwise), in rigid 0
 
     [output]
     dir = "run"                  # the run folder
@@ -193,6 +195,7 @@ class SOConfig:
     load_threshold_n: float | None = 20.0
     executor: str = "serial"
     workers: int = 1
+    min_activation: float | None = None
 
 
 @dataclass(frozen=True)
@@ -492,7 +495,10 @@ def _so(r: _Reader) -> SOConfig:
         reserve_optimal_force=float(r.number("reserve_optimal_force", 1.0, lo=0.0, lo_open=True) or 1.0),
         load_threshold_n=None if thr is not None and thr < 0 else thr,
         executor=ex, workers=workers,
+        min_activation=r.number("min_activation", None, lo=0.0),
     )
+    if c.min_activation is not None and c.min_activation >= 1.0:
+        raise r.fail("min_activation", c.min_activation, "a number >= 0 and < 1")
     if c.filter_order % 2:
         raise r.fail("filter_order", c.filter_order, "an even integer >= 2")
     r.done()

@@ -319,6 +319,22 @@ def _body_weight(pkg: Any) -> float:
     return model_mass(pkg) * GRAVITY
 
 
+def so_floor(cfg: PipelineConfig) -> tuple[float, str]:
+    """The SO's activation floor and why ('' for the plain 0): so.min_activation when given;
+    else, in deformable mode with an .osim source, the floor the model declares
+    (:func:`readysim_mj.so.declared_activation_floor`: with the quadriceps off nothing holds a
+    deformable knee's patella, which rolls off); else 0, as OpenSim's SO."""
+    so, mc = cfg.so, cfg.model
+    if so.min_activation is not None:
+        return float(so.min_activation), "so.min_activation"
+    if so.mode == "deformable" and mc.kind == "osim" and mc.path is not None:
+        from readysim_mj.so import declared_activation_floor
+
+        floor = declared_activation_floor(mc.path)
+        return floor, f"the floor {mc.path.name} declares for its muscles" if floor else ""
+    return 0.0, ""
+
+
 def _load_model(cfg: PipelineConfig, out: Path, state: _State, resume: bool) -> tuple[Any, str, float]:
     from readysim_mj.mjcf.package import load_package
 
@@ -597,11 +613,14 @@ def _run_so_stage(cfg: PipelineConfig, pkg: Any, ik: Any, tc: TrialConfig, tdir:
     kin, loads, idr = _so_inputs(cfg, pkg, ik, tc)
     idm = id_model(pkg)
     reserves = _reserves(cfg, pkg, idm.coordinates, notes)
+    floor, why = so_floor(cfg)
+    if why:
+        notes.append(f"{tc.name}: activations >= {floor:g} ({why})")
     if so.mode == "deformable":  # secondary knee coordinates solved with the activations
         from readysim_mj.so import static_optimization
 
         settings = SOSettings(cost=so.cost, exponent=so.exponent, mode="deformable",
-                              executor=so.executor, workers=so.workers)
+                              executor=so.executor, workers=so.workers, min_activation=floor)
         print(f"{tc.name}: static optimization (deformable) of {kin.n} frames", file=sys.stderr, flush=True)
         res = static_optimization(pkg, kin, idr, reserves=reserves, settings=settings,
                                   out_dir=tdir / "so_frames", resume=resume)
@@ -610,7 +629,7 @@ def _run_so_stage(cfg: PipelineConfig, pkg: Any, ik: Any, tc: TrialConfig, tdir:
             notes.append(f"{tc.name}: deformable SO did not converge on {n_bad} of {kin.n} frames "
                          "(their loads are the solver's best iterate; see so_frames.csv)")
         return kin, loads, idr, res
-    settings = SOSettings(cost=so.cost, exponent=so.exponent)
+    settings = SOSettings(cost=so.cost, exponent=so.exponent, min_activation=floor)
     qpos, qvel, _, J = map_state(idm, kin.q, kin.qdot, kin.qddot)
     frames = [{"qpos": qpos[i], "qvel": qvel[i], "J": J[i], "tau": idr.generalized_forces[i]} for i in range(kin.n)]
     print(f"{tc.name}: static optimization ({so.mode}) of {kin.n} frames", file=sys.stderr, flush=True)
