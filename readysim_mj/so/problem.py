@@ -173,9 +173,9 @@ class SOSettings:
     lenhart2015 (its knee solve makes 180-273 evaluations per CPU second here); ``validate
     so-healthy`` with the activation floor lenhart2015.osim declares (0.01) converges 34 of 34
     frames without it binding (at most a few thousand evaluations a frame; with no floor, 29 of
-    34, the heel-strike frames' chain running out at 40,000-62,000; measured); about 150 s on DM (85-145 a second: its implant meshes' elastic
-    foundation is slower), where og3's bench frames need at most 12,491 in all (measured
-    without a budget); chunk: consecutive deformable frames per warm-started chain, the unit a
+    34, the heel-strike frames' chain running out at 40,000-62,000; measured); about 150 s on
+    DM (85-145 a second: its implant meshes' elastic foundation is slower), where og3's bench
+    frames need at most 12,491 in all (measured without a budget); chunk: consecutive deformable frames per warm-started chain, the unit a
     worker takes (None: ``readysim_mj.parallel.DEFAULT_CHUNK``); the results depend on it (a
     chain's first frame starts cold), never on the executor or the worker count.
 
