@@ -20,6 +20,8 @@ from readysim_mj.knee.ligaments import (
     ligament_strain,
     ligament_tendon_ids,
     pair_coefficients,
+    set_slack_length,
+    slack_variant,
     tendon_jacobian,
     tendon_spring_forces,
 )
@@ -396,3 +398,70 @@ def test_matches_opensim_blankevoort1991ligament():
                 damping=3.0,
             )
             assert float(ref) == pytest.approx(lig.getTotalForce(state), rel=1e-12, abs=1e-12)
+
+
+def test_set_slack_length_moves_the_law_and_keeps_stiffness():
+    """A new slack length gives the pair the law at that slack length: the same linear
+    stiffness and transition strain, the damping still c / L0, the metadata updated."""
+    spec = _base_spec()
+    add_blankevoort_ligament(spec, "LCL", ["origin", "insertion"], L0, K, ET, damping=3.0)
+    meta = {"name": "LCL", "tendons": ["LCL", "LCL" + LINEAR_SUFFIX], "slack_length": L0,
+            "linear_stiffness": K, "transition_strain": ET}
+    l0 = 0.9 * L0
+    set_slack_length(spec, meta, l0)
+    assert meta["slack_length"] == l0
+    model = spec.compile()
+    p = ligament_params(model, "LCL")
+    assert p.slack_length == pytest.approx(l0, rel=1e-12)
+    assert p.linear_stiffness == pytest.approx(K, rel=1e-12)
+    assert p.transition_strain == pytest.approx(ET, rel=1e-12)
+    assert p.damping == pytest.approx(3.0, rel=1e-12)
+    data = mujoco.MjData(model)
+    q = _q_for_strain(np.array([0.02, 0.2]), L0)  # strains 2 and 20 % of the old slack length
+    for _ in _sweep(model, data, q):
+        length = data.ten_length[0]
+        assert ligament_forces(model, data, ["LCL"])[0] == pytest.approx(
+            float(blankevoort_force(length, l0, K, ET)), rel=1e-9)
+    with pytest.raises(ModelError, match="slack_length"):
+        set_slack_length(spec, meta, -1.0)
+
+
+def test_slack_variant_saves_loads_and_reuses(tmp_path):
+    """slack_variant on the committed default package: only the chosen bundles change, the
+    package on disk says so, a second call with the same record reuses it, another rebuilds."""
+    from readysim_mj.mjcf import default_model as dm
+    from readysim_mj.mjcf.package import load_package, read_meta
+
+    pkg = load_package(dm.default_package_path())
+    names = [lg["name"] for lg in pkg.meta["ligaments"]]
+    assert len(names) >= 2
+    chosen = names[:2]
+    out = tmp_path / "tight"
+    v = slack_variant(pkg, chosen, 0.9, out)
+    assert v.path == out and (out / "model.xml").is_file()
+    rec = read_meta(out)["ligament_slack"]
+    assert rec["factor"] == 0.9 and rec["ligaments"] == sorted(chosen)
+    for lg, lv in zip(pkg.meta["ligaments"], v.meta["ligaments"], strict=True):
+        a, b = ligament_params(pkg.model, lg["name"]), ligament_params(v.model, lg["name"])
+        f = 0.9 if lg["name"] in chosen else 1.0
+        assert b.slack_length == pytest.approx(f * a.slack_length, rel=1e-12), lg["name"]
+        assert lv["slack_length"] == pytest.approx(f * lg["slack_length"], rel=1e-12)
+        assert b.linear_stiffness == pytest.approx(a.linear_stiffness, rel=1e-9)
+    # nothing else moved: bodies, joints, muscles' tendons
+    np.testing.assert_allclose(v.model.body_pos, pkg.model.body_pos, atol=1e-12)
+    np.testing.assert_array_equal(v.model.jnt_range, pkg.model.jnt_range)
+    assert v.model.ntendon == pkg.model.ntendon and v.model.nu == pkg.model.nu
+    stamp = (out / "model.xml").stat().st_mtime_ns
+    again = slack_variant(pkg, list(reversed(chosen)), 0.9, out)
+    assert (out / "model.xml").stat().st_mtime_ns == stamp
+    assert ligament_params(again.model, chosen[0]).slack_length == pytest.approx(
+        0.9 * ligament_params(pkg.model, chosen[0]).slack_length, rel=1e-12)
+    other = slack_variant(pkg, chosen, 0.8, out)
+    assert read_meta(out)["ligament_slack"]["factor"] == 0.8
+    assert ligament_params(other.model, chosen[0]).slack_length == pytest.approx(
+        0.8 * ligament_params(pkg.model, chosen[0]).slack_length, rel=1e-12)
+    with pytest.raises(ModelError, match="unknown bundles"):
+        slack_variant(pkg, ["no_such_bundle"], 0.9, tmp_path / "x")
+    with pytest.raises(ModelError, match="positive"):
+        slack_variant(pkg, chosen, 0.0, tmp_path / "y")
+    assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()

@@ -8,15 +8,19 @@ import mujoco
 import numpy as np
 import pytest
 
-from readysim_mj.errors import DataMissingError, FormatError, ReadySimError
+from readysim_mj.errors import DataMissingError, FormatError, ModelError, ReadySimError
 from readysim_mj.mjcf.package import ModelPackage
 from readysim_mj.so import ExternalLoadSet, Kinematics, id_model
 from readysim_mj.so.etibia import (
+    EtibiaTrial,
+    choose_lateral_slack,
     force_metrics,
     grf_line_baseline,
+    lateral_bundles,
     peak_values,
     read_etibia,
     right_foot_cycle,
+    with_lateral_slack,
 )
 from readysim_mj.so.reaction import (
     compartment_split,
@@ -254,6 +258,56 @@ def test_metrics_and_baseline() -> None:
     assert peak_values(x, pct) == pytest.approx((1.0, 2.0), abs=1e-3)
     with pytest.raises(ReadySimError):
         force_metrics(np.zeros(3), np.zeros(4))
+
+
+def _trial(name: str, pred: float, med: float, meas: float = 1000.0) -> EtibiaTrial:
+    """A made-up trial: constant predicted total / medial and measured force (N; BW 1000 N)."""
+    pct = np.linspace(0.0, 100.0, 101)
+    one = np.ones(101)
+    return EtibiaTrial(name=name, mode="deformable", cycle=(0.0, 1.0), pct=pct, body_weight_n=1000.0,
+                       predicted={"total": pred * one, "medial": med * one, "lateral": (pred - med) * one},
+                       measured={"total": meas * one, "medial": 0.5 * meas * one, "lateral": 0.5 * meas * one},
+                       muscle_names=(), muscle_force=np.zeros((101, 0)), grf=np.zeros((101, 3)),
+                       grf_vertical=np.zeros(101), frames=6, converged_fraction=1.0, seconds=0.0)
+
+
+def test_choose_lateral_slack_takes_the_least_total_plus_medial() -> None:
+    runs = {1.0: [_trial("og3", 600.0, 590.0), _trial("og4", 700.0, 650.0)],   # too little, medial
+            0.9: [_trial("og3", 950.0, 500.0), _trial("og4", 1050.0, 520.0)],  # near
+            0.8: [_trial("og3", 1400.0, 600.0), _trial("og4", 1500.0, 650.0)]}  # too much
+    best, rows = choose_lateral_slack(runs)
+    assert best == 0.9
+    assert [r["lateral_slack"] for r in rows] == [1.0, 0.9, 0.8]
+    assert rows[1]["total_rmse_bw"] == pytest.approx(np.sqrt((0.05**2 + 0.05**2) / 2))
+    assert rows[0]["medial_rmse_bw"] == pytest.approx(np.sqrt((0.09**2 + 0.15**2) / 2))
+    with pytest.raises(ReadySimError):
+        choose_lateral_slack({})
+
+
+def test_lateral_bundles_are_the_collateral_complex() -> None:
+    from types import SimpleNamespace
+
+    ligs = [{"name": n} for n in ("LCL1", "LCL10", "PFL3", "lPFL1", "ITB_r", "MCLd1", "pCAP2")]
+    assert lateral_bundles(SimpleNamespace(meta={"ligaments": ligs}, path="p")) == ("LCL1", "LCL10", "PFL3")
+    with pytest.raises(ModelError, match="no ligament bundle"):
+        lateral_bundles(SimpleNamespace(meta={"ligaments": ligs[3:]}, path="p"))
+    su = object()
+    assert with_lateral_slack(su, 1.0) is su  # the model's own: nothing built
+
+
+@pytest.mark.parametrize("options, match", [
+    ({"lateral_slack": "tight"}, "lateral_slack"),
+    ({"lateral_slack": "-0.9"}, "positive"),
+    ({"trial_workers": "two"}, "trial_workers"),
+    ({"trial_workers": "0"}, "trial_workers"),
+])
+def test_so_etibia_options_are_checked_before_any_work(options: dict, match: str) -> None:
+    from readysim_mj.checks.registry import CheckContext, run_check
+
+    with pytest.raises(ReadySimError, match=match):
+        run_check("validate", "so-etibia", CheckContext(None, {"model": "DM", **options}))
+    with pytest.raises(ReadySimError, match="calibration trials"):
+        run_check("validate", "so-etibia", CheckContext(None, {"lateral_slack": "calibrate"}, quick=True))
 
 
 def test_real_etibia_file_and_cycle(shared_data: Path) -> None:

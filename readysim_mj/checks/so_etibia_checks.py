@@ -15,16 +15,40 @@ heel strike to right heel strike from the plates, 20 N threshold), time-normalis
   frame (``DEFORMABLE_STEP`` = 6: 20 Hz of the 120 Hz markers, the dissertation's 5-20 Hz;
   seen on a 2-worker pool, from snapshots of the running check: og3's cycle done in under
   25 min, og4's still running after 38 min with frames on their CPU budgets, so it is not the
-  default yet), interpolated to the 101 points;
-  options ``executor``, ``workers``, ``chunk`` as for the SO; it is the mode judged when at
-  least ``MIN_CONVERGED`` of its frames converged, else it is reported and the rigid mode
-  judged.
+  default yet), interpolated to the 101 points; the lateral collateral complex's slack lengths
+  scaled by ``lateral_slack_factor`` (below); option ``trial_workers=N``: N trials at a time
+  in a process pool (each trial's SO serial, its frames one warm chain: the results of a
+  serial run); otherwise ``executor``, ``workers``, ``chunk`` as for the SO; it is the mode
+  judged when at least ``MIN_CONVERGED`` of its frames converged, else it is reported and the
+  rigid mode judged;
+- ``deformable_untensioned`` (reported, option ``untensioned``, on by default): the deformable
+  SO on the model's own lateral soft tissues (slack factor 1), the "before" of the effect;
+- ``rigid_no_ligaments`` (reported): the rigid reaction with the ligaments left out of its
+  balance. The rigid reaction's lateral load is the ligaments': the markers put the knee 3-4 deg
+  further in adduction than the implant seats under load (og3 stance: knee_add +0.05-0.07 rad
+  against -0.02 rad settled), which strains the LCL and popliteofibular ligament to 230-430 N together;
+  with them out the lateral compartment carries almost nothing, as in the deformable knee.
 
-The one calibrated parameter, a strength factor on the knee-crossing muscles, is chosen on og3
-and og4 only (grid ``STRENGTH_FACTORS``, least total + medial RMSE); og5 and og6 are held out and
-judged. The measured force never enters a prediction. Baseline: a straight line in the right
-foot's vertical GRF fitted by least squares to the measured force itself (all trials run).
-Quick: trial og5 only, markers down-sampled by 4, no calibration (factor 1).
+Calibrated parameters, each chosen on og3 and og4 only (least total + medial RMSE pooled over
+them); og5 and og6 are held out and judged:
+- a strength factor on the knee-crossing muscles (grid ``STRENGTH_FACTORS``, rigid mode);
+- ``lateral_slack_factor``: the slack lengths of the lateral collateral complex (LCL1-10,
+  PFL1-10; :data:`readysim_mj.so.etibia.LATERAL_TISSUES`) times a factor (grid
+  ``LATERAL_SLACK_FACTORS``, deformable mode; option ``lateral_slack=F`` fixes it, 1 the
+  model's own). Why (measured on og3, the deformable SO at 35 and 45 % of the cycle): with the
+  model's own slack lengths the lateral condyle lifts off in stance (0.09 / 0.19 BW against
+  1.35 / 1.18 measured), the LCL carrying 63-75 N; tightened to 0.85 the knee seats on both
+  condyles (lateral 1.20 / 1.16 BW, total 2.30 / 2.39 against 2.51 / 2.19 measured), LCL and
+  popliteofibular ligament at 390 and 300 N. Those tensions are above what an LCL alone carries
+  in vivo: the factor stands for the lateral restraint (ligaments balanced at the implant's
+  surgery, and the lateral muscles, biceps femoris, tensor fasciae latae through the iliotibial
+  band, lateral gastrocnemius, that a minimum-effort SO does not co-activate) lumped into the
+  collateral complex. The iliotibial band, which spans the hip too, is left out: tightened
+  with them it loaded the knee at heel strike and in swing (og3: 1.7 BW at heel strike
+  against 0.9 measured).
+The measured force never enters a prediction. Baseline: a straight line in the right foot's
+vertical GRF fitted by least squares to the measured force itself (all trials run). Quick:
+trial og5 only, markers down-sampled by 4, no calibration (factors 1).
 """
 
 from __future__ import annotations
@@ -138,11 +162,14 @@ def validate_so_etibia(ctx: CheckContext) -> CheckResult:
     from readysim_mj.so import SOSettings
     from readysim_mj.so.etibia import (
         DEFORMABLE_MIN_ACTIVATION,
+        LATERAL_SLACK_FACTORS,
         SO_COST,
         STRENGTH_FACTORS,
         TRIALS,
         calibrate_knee_strength,
+        choose_lateral_slack,
         deformable_available,
+        deformable_trials,
         predict,
         setup,
         trial_inputs,
@@ -151,10 +178,31 @@ def validate_so_etibia(ctx: CheckContext) -> CheckResult:
     model = str(ctx.options.get("model", "DM"))
     if model != "DM":
         raise ReadySimError(f"so-etibia runs on the instrumented-implant subject DM, found --model {model}")
+    o = ctx.options
+    lat_opt = str(o.get("lateral_slack", "1" if ctx.quick else "calibrate"))
+    if lat_opt != "calibrate":
+        try:
+            lat_fixed = float(lat_opt)
+        except ValueError:
+            raise ReadySimError(f"--option lateral_slack={lat_opt!r}: expected a positive number "
+                                "(the lateral soft tissues' slack factor) or 'calibrate'") from None
+        if not (lat_fixed > 0 and np.isfinite(lat_fixed)):
+            raise ReadySimError(f"--option lateral_slack={lat_opt!r}: expected a positive number")
+    untensioned = str(o.get("untensioned", "0" if ctx.quick else "1")) not in ("0", "false", "no")
+    try:
+        trial_workers = int(o.get("trial_workers", 1))
+    except ValueError:
+        trial_workers = 0
+    if trial_workers < 1:
+        raise ReadySimError(f"--option trial_workers={o.get('trial_workers')!r}: expected a whole "
+                            "number >= 1")
+    names = QUICK_TRIALS if ctx.quick else TRIALS
+    if lat_opt == "calibrate" and not set(CALIBRATION) <= set(names):
+        raise ReadySimError(f"--option lateral_slack=calibrate needs the calibration trials "
+                            f"{', '.join(CALIBRATION)} (not run in quick mode): give a factor instead")
     data = ctx.require_data()
     t_start, c_start = time.perf_counter(), time.process_time()
     su = setup(data, cache_dir=ctx.cache_dir, package=ctx.options.get("package"))
-    names = QUICK_TRIALS if ctx.quick else TRIALS
     notes: list[str] = []
     tables: dict[str, list[dict[str, Any]]] = {}
     metrics: dict[str, Any] = {"trials": len(names), "body_weight_n": None}
@@ -173,39 +221,73 @@ def validate_so_etibia(ctx: CheckContext) -> CheckResult:
     tables["calibration (og3-og4 only)"] = calib
     by_mode = {"rigid": rigid}
     times = {"rigid": rigid_s}
+    # diagnostic: the same reaction with the ligaments left out of the balance (slack): how much
+    # of the rigid knee's load, and of its lateral share, the ligaments strained by the markers'
+    # knee adduction carry
+    t0 = time.perf_counter()
+    by_mode["rigid_no_ligaments"] = [predict(su, inputs[n], knee_strength=factor, ligaments=False)
+                                     for n in names]
+    times["rigid_no_ligaments"] = time.perf_counter() - t0
 
     # ---------------------------------------------------------------- deformable
-    modes_run = ["rigid"]
+    modes_run = ["rigid", "rigid_no_ligaments"]
     if deformable_available():
         t0 = time.perf_counter()
-        o = ctx.options
         nfr = None if "deformable_step" in o else int(o.get("deformable_frames", 3 if ctx.quick else 6))
         dstep = int(o.get("deformable_step", DEFORMABLE_STEP))
         dset = SOSettings(**SO_COST, min_activation=DEFORMABLE_MIN_ACTIVATION,
                           executor=str(o.get("executor", "serial")),
                           workers=int(o["workers"]) if "workers" in o else None,
                           chunk=int(o["chunk"]) if "chunk" in o else None)
+        held = [n for n in names if n not in CALIBRATION]
+
+        def run(jobs: list[tuple[float, str]]) -> dict[tuple[float, str], Any]:
+            got = deformable_trials(su, jobs, data_dir=data, cache_dir=ctx.cache_dir, quick=ctx.quick,
+                                    frames=nfr, step=1 if nfr is not None else dstep,
+                                    knee_strength=factor, so_settings=dset, workers=trial_workers)
+            return dict(zip(jobs, got, strict=True))
+
         try:
-            # probe on the first and last frame of one trial: does the result carry tf_*?
-            probe = trial_inputs(su, names[0], "deformable", quick=True, frames=2)
-            tp = time.perf_counter()
-            predict(su, probe, knee_strength=factor, so_settings=dset)
-            per_frame = (time.perf_counter() - tp) / max(probe.kin.n, 1)
-            notes.append(f"deformable probe: {probe.kin.n} frames, {per_frame:.2f} s a frame")
-            dtr = []
-            for n in names:
-                inp = (trial_inputs(su, n, "deformable", quick=ctx.quick, frames=nfr) if nfr is not None
-                       else trial_inputs(su, n, "deformable", step=dstep))
-                dtr.append(predict(su, inp, knee_strength=factor, so_settings=dset))
+            done: dict[tuple[float, str], Any] = {}
+            if lat_opt == "calibrate":
+                # the calibration trials over the grid, and the model's own knee on the held-out ones
+                first = [(float(f), n) for f in LATERAL_SLACK_FACTORS for n in names if n in CALIBRATION]
+                if untensioned:
+                    first += [(1.0, n) for n in held]
+                done.update(run(first))
+                lat, lat_rows = choose_lateral_slack(
+                    {float(f): [done[(float(f), n)] for n in CALIBRATION] for f in LATERAL_SLACK_FACTORS})
+                tables["lateral slack calibration (og3-og4 only, deformable)"] = lat_rows
+            else:
+                lat = lat_fixed
+            rest = [(lat, n) for n in names if (lat, n) not in done]
+            if untensioned and lat != 1.0:
+                rest += [(1.0, n) for n in names if (1.0, n) not in done and (1.0, n) not in rest]
+            done.update(run(rest))
+            dtr = [done[(lat, n)] for n in names]
             by_mode["deformable"] = dtr
+            metrics["lateral_slack_factor"] = lat
             modes_run.append("deformable")
             times["deformable"] = time.perf_counter() - t0
+            if lat != 1.0 and untensioned:
+                by_mode["deformable_untensioned"] = [done[(1.0, n)] for n in names]
+                modes_run.append("deformable_untensioned")
+                notes.append("deformable_untensioned: the same deformable SO on the model's own lateral "
+                             "soft tissues (slack factor 1), reported, not judged (option untensioned=0 "
+                             "leaves it out; its wall time is inside wall_s_deformable)")
             metrics["deformable_frames_total"] = int(sum(t.frames for t in dtr))
             how = (f"{nfr} frames a trial (evenly over the cycle; option deformable_frames)" if nfr is not None
                    else f"the whole cycle at every {dstep}th marker frame (option deformable_step)")
             notes.append(f"deformable: {how}, interpolated to 101 points; activations >= "
                          f"{DEFORMABLE_MIN_ACTIVATION:g}; knee-muscle strength factor {factor:g} from "
-                         f"the rigid calibration; executor {dset.executor}")
+                         f"the rigid calibration; {trial_workers} trial(s) at a time (option "
+                         f"trial_workers; then each trial's SO serial), else executor {dset.executor}")
+            notes.append(
+                f"deformable: the lateral collateral complex's (LCL, popliteofibular ligament) slack "
+                f"lengths x {lat:g} ("
+                + ("chosen on og3-og4 only, grid " + str(list(LATERAL_SLACK_FACTORS)) + ", least total + "
+                   "medial RMSE of the deformable SO" if lat_opt == "calibrate" else "option lateral_slack")
+                + "); 1: the model's own")
         except (ReadySimError, ValueError, RuntimeError, np.linalg.LinAlgError) as e:
             notes.append(f"deformable mode offered but did not run: {type(e).__name__}: {str(e)[:300]}")
     else:
@@ -227,7 +309,8 @@ def validate_so_etibia(ctx: CheckContext) -> CheckResult:
         for k, v in mm.items():
             metrics[f"{k}_{mode}"] = v
         metrics[f"converged_fraction_{mode}"] = float(np.mean([t.converged_fraction for t in trs]))
-        metrics[f"wall_s_{mode}"] = times[mode]
+        if mode in times:
+            metrics[f"wall_s_{mode}"] = times[mode]
         tables[f"per trial ({mode})"] = _trial_rows(trs, mode)
         tables[f"curves every 5 % ({mode})"] = _curve_rows(trs, mode)
     for k, v in _mode_metrics(by_mode[judged]).items():
@@ -259,6 +342,9 @@ def validate_so_etibia(ctx: CheckContext) -> CheckResult:
         "quadriceps' extension moment); medial/lateral by moment balance about the femoral "
         "condyles' most distal points (Winby 2009), compressive only (a condyle the balance "
         "puts in tension lifts off: lift_off_fraction of the frames per trial)",
+        "rigid_no_ligaments (reported, never judged): the same reaction with the ligaments left out "
+        "of the balance; its difference from rigid is what the ligaments carry at the markers' knee "
+        "adduction (which strains the lateral soft tissues of this model)",
         *ANCHORS,
     ]
     return CheckResult(metrics=metrics, thresholds=thresholds, notes=notes, tables=tables)

@@ -244,6 +244,27 @@ def add_blankevoort_ligament(
     return names
 
 
+def set_slack_length(spec: mujoco.MjSpec, ligament: dict, slack_length: float) -> None:
+    """Give one bundle the slack length ``slack_length`` [m], its linear stiffness and
+    transition strain kept: its metadata entry ``ligament`` (edited in place) and its tendon
+    pair in ``spec`` (the pair's coefficient and upper edge, :func:`pair_coefficients`, and the
+    first tendon's damping c / L0). A tendon the spec lacks is skipped."""
+    l_old = float(ligament["slack_length"])
+    l0, k, et = _check_params(slack_length, ligament["linear_stiffness"],
+                              ligament["transition_strain"], str(ligament.get("name", "")))
+    b, l1 = pair_coefficients(l0, k, et)
+    tendons = ligament.get("tendons") or [ligament["name"]]
+    for i, (tname, coef, upper) in enumerate(zip(tendons, (b, -b), (l0, l1), strict=False)):
+        t = spec.tendon(tname)
+        if t is None:
+            continue
+        t.stiffness = [0.0, coef, 0.0]
+        t.springlength = [0.0, upper]
+        if i == 0 and t.damping[0] != 0.0:
+            t.damping = [float(t.damping[0]) * l_old / l0, 0.0, 0.0]
+    ligament["slack_length"] = l0
+
+
 # ----------------------------------------------------------------------------- reading
 
 
@@ -392,3 +413,55 @@ def ligament_params(model: mujoco.MjModel, name: str) -> BlankevoortParams:
         transition_strain=et,
         damping=float(model.tendon_damping[i] * l0),
     )
+
+
+def slack_variant(pkg, names: Sequence[str], factor: float, out_dir) -> object:
+    """The package ``pkg`` (a ModelPackage loaded from its folder) with the slack lengths of
+    the ligament bundles ``names`` times ``factor`` (< 1 tightens them), saved at ``out_dir``
+    and loaded from there, so that worker processes, which load packages from disk, see it.
+
+    The metadata records the change (``ligament_slack``: factor, bundles, and a digest of the
+    source package's files); a package already at ``out_dir`` with the same record is loaded,
+    not rebuilt. Raises ModelError for an unknown bundle or a factor that is not positive."""
+    import copy
+    import hashlib
+    from pathlib import Path
+
+    from readysim_mj.mjcf.package import (
+        MESH_DIR,
+        META_FILE,
+        MODEL_FILE,
+        load_package,
+        read_meta,
+        write_package,
+    )
+
+    f = float(factor)
+    if not (math.isfinite(f) and f > 0):
+        raise ModelError(f"ligament slack factor must be a positive number, found {factor!r}")
+    if pkg.path is None:
+        raise ModelError("slack_variant needs a package loaded from a folder (pkg.path is None)")
+    src = Path(pkg.path)
+    known = {lg["name"] for lg in pkg.meta.get("ligaments", [])}
+    chosen = sorted(set(names))
+    unknown = [n for n in chosen if n not in known]
+    if unknown or not chosen:
+        raise ModelError(f"ligament slack variant of {src}: unknown bundles {unknown or 'none given'}; "
+                         f"the package has {len(known)} bundles")
+    digest = hashlib.sha256()
+    for part in (MODEL_FILE, META_FILE):
+        digest.update((src / part).read_bytes())
+    record = {"factor": f, "ligaments": chosen, "source": str(src), "source_digest": digest.hexdigest()[:24]}
+    out = Path(out_dir)
+    if (out / META_FILE).is_file() and read_meta(out).get("ligament_slack") == record:
+        return load_package(out)
+    spec = mujoco.MjSpec.from_file(str(src / MODEL_FILE))
+    meta = copy.deepcopy(read_meta(src))
+    for lg in meta.get("ligaments", []):
+        if lg["name"] in chosen:
+            set_slack_length(spec, lg, float(lg["slack_length"]) * f)
+    meta["ligament_slack"] = record
+    mesh_root = src / MESH_DIR
+    meshes = {str(p.relative_to(mesh_root)): p.read_bytes() for p in sorted(mesh_root.rglob("*")) if p.is_file()}
+    write_package(spec, meta, out, meshes)
+    return load_package(out)

@@ -68,7 +68,7 @@ def tendon_lengths(model, qpos: np.ndarray, names: Sequence[str]) -> np.ndarray:
 def rescale_paths(spec, meta: dict[str, Any], l_before: Mapping[str, float], l_after: Mapping[str, float]) -> dict[str, float]:
     """Update muscle l_opt, l_ts (meta) and lengthrange (meta and spec), and ligament slack lengths
     (meta and the two-tendon spring), by k = l_after / l_before. Returns k per path."""
-    from readysim_mj.knee.ligaments import pair_coefficients
+    from readysim_mj.knee.ligaments import set_slack_length
 
     ks: dict[str, float] = {}
     for m in meta.get("muscles", []):
@@ -88,14 +88,7 @@ def rescale_paths(spec, meta: dict[str, Any], l_before: Mapping[str, float], l_a
         ks[lg["name"]] = k
         if abs(k - 1.0) < 1e-12:
             continue
-        l0 = float(lg["slack_length"]) * k
-        lg["slack_length"] = l0
-        b, l1 = pair_coefficients(l0, float(lg["linear_stiffness"]), float(lg["transition_strain"]))
-        for tname, coef, upper in zip(tendons, (b, -b), (l0, l1), strict=False):
-            t = spec.tendon(tname)
-            if t is not None:
-                t.stiffness = [0.0, coef, 0.0]
-                t.springlength = [0.0, upper]
+        set_slack_length(spec, lg, float(lg["slack_length"]) * k)
     return ks
 
 

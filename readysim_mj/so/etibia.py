@@ -71,6 +71,10 @@ __all__ = [
     "knee_muscles",
     "pooled_rmse",
     "calibrate_knee_strength",
+    "lateral_bundles",
+    "with_lateral_slack",
+    "choose_lateral_slack",
+    "deformable_trials",
 ]
 
 MODEL_DIR = "grand_challenge_DM"
@@ -93,6 +97,13 @@ STRENGTH_FACTORS = (0.75, 1.0, 1.5, 2.0)
 DEFORMABLE_MIN_ACTIVATION = 0.01
 SO_COST = {"cost": "stress", "exponent": 2.0}  # the SO's cost, both modes: sum (F / PCSA)^2
 FREE_KNEE: tuple[str, ...] = ("knee_add_r",)
+# DM.osim's lateral collateral complex: the lateral collateral ligament (LCL1-10) and the
+# popliteofibular ligament (PFL1-10), bundles from the femur to the fibula that cross the knee
+# alone (the iliotibial band, ITB_r, spans the hip too: tightened, it loads the knee with hip
+# flexion, at heel strike and in swing; measured on og3)
+LATERAL_TISSUES = r"^(LCL\d+|PFL\d+)$"
+# their slack-length factors tried (deformable mode, on og3-og4 only): < 1 tightens them
+LATERAL_SLACK_FACTORS = (1.0, 0.85)
 PARTS = ("total", "medial", "lateral")
 
 
@@ -578,6 +589,97 @@ def calibrate_knee_strength(su: Setup, inputs: Sequence[TrialInputs],
         if tot + med < best_cost:
             best, best_cost = float(f), tot + med
     return best, rows
+
+
+def lateral_bundles(pkg: Any) -> tuple[str, ...]:
+    """The package's ligament bundles among the lateral soft tissues (``LATERAL_TISSUES``)."""
+    import re
+
+    rx = re.compile(LATERAL_TISSUES)
+    names = tuple(lg["name"] for lg in pkg.meta.get("ligaments", []) if rx.match(lg["name"]))
+    if not names:
+        raise ModelError(f"the package at {pkg.path} has no ligament bundle matching {LATERAL_TISSUES}")
+    return names
+
+
+def with_lateral_slack(su: Setup, factor: float, cache_dir: str | Path | None = None) -> Setup:
+    """``su`` with the slack lengths of its package's lateral soft tissues (:func:`lateral_bundles`)
+    times ``factor`` (a package saved under ``cache_dir``, default the system temp folder,
+    :func:`readysim_mj.knee.ligaments.slack_variant`); factor 1 gives ``su`` itself. The rigid
+    variant and the settled table are kept: the markers' IK does not see the ligaments."""
+    import dataclasses
+    import tempfile
+
+    from readysim_mj.knee.ligaments import slack_variant
+
+    if float(factor) == 1.0:
+        return su
+    cache = Path(cache_dir) if cache_dir else Path(tempfile.gettempdir()) / "readysim-mj-cache"
+    out = cache / "so_etibia" / f"DM_lateral_slack_{float(factor):.4f}"
+    pkg = slack_variant(su.package, lateral_bundles(su.package), float(factor), out)
+    return dataclasses.replace(su, package=pkg)
+
+
+def choose_lateral_slack(runs: Mapping[float, Sequence[EtibiaTrial]]) -> tuple[float, list[dict[str, float]]]:
+    """The lateral soft tissues' slack factor whose deformable trials (``runs[factor]``: the
+    calibration trials only, og3 and og4) have the least total + medial RMSE (BW, pooled), and
+    one row per factor (the same criterion as :func:`calibrate_knee_strength`)."""
+    rows: list[dict[str, float]] = []
+    best, best_cost = None, np.inf
+    for f, tr in runs.items():
+        tot, med = pooled_rmse(tr, "total"), pooled_rmse(tr, "medial")
+        rows.append({"lateral_slack": float(f), "total_rmse_bw": tot, "medial_rmse_bw": med,
+                     "lateral_rmse_bw": pooled_rmse(tr, "lateral"),
+                     "converged": float(np.mean([t.converged_fraction for t in tr]))})
+        if tot + med < best_cost:
+            best, best_cost = float(f), tot + med
+    if best is None:
+        raise ReadySimError("choose_lateral_slack: no factor was run")
+    return best, rows
+
+
+def _deformable_job(job: tuple) -> EtibiaTrial:
+    """One (lateral slack factor, trial) of :func:`deformable_trials`, the setup rebuilt from
+    the files (a worker process)."""
+    data_dir, cache_dir, package, factor, name, kw, knee_strength, settings = job
+    su = setup(data_dir, cache_dir=cache_dir, package=package)
+    sv = with_lateral_slack(su, factor, cache_dir)
+    return predict(sv, trial_inputs(sv, name, "deformable", **kw), knee_strength=knee_strength,
+                   so_settings=settings)
+
+
+def deformable_trials(su: Setup, jobs: Sequence[tuple[float, str]], *, data_dir: str | Path,
+                      cache_dir: str | Path | None = None, quick: bool = False,
+                      frames: int | None = None, step: int = 1, knee_strength: float = 1.0,
+                      so_settings: Any = None, workers: int = 1) -> list[EtibiaTrial]:
+    """The deformable SO of each (lateral slack factor, trial name) in ``jobs``, in order.
+    ``workers`` > 1: the jobs run in a process pool, a trial to a worker (its frames stay one
+    warm chain, its SO serial), so the results are the ones a serial run gives. The slack
+    variants are built here first (the workers only load them)."""
+    import dataclasses
+    from concurrent.futures import ProcessPoolExecutor
+
+    from readysim_mj.parallel import _mp_context
+    from readysim_mj.so import SOSettings
+
+    settings = so_settings or SOSettings(**SO_COST)
+    kw = {"quick": quick, "step": step, "frames": frames}
+    for f in sorted({float(f) for f, _ in jobs}):
+        with_lateral_slack(su, f, cache_dir)
+    if workers <= 1 or len(jobs) <= 1:
+        out = []
+        for f, n in jobs:
+            sv = with_lateral_slack(su, float(f), cache_dir)
+            out.append(predict(sv, trial_inputs(sv, n, "deformable", **kw), knee_strength=knee_strength,
+                               so_settings=settings))
+        return out
+    if su.package.path is None:
+        raise ReadySimError("deformable_trials with workers > 1 needs a package loaded from a folder")
+    serial = dataclasses.replace(settings, executor="serial", workers=None)
+    args = [(str(data_dir), None if cache_dir is None else str(cache_dir), str(su.package.path),
+             float(f), n, kw, knee_strength, serial) for f, n in jobs]
+    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=_mp_context()) as pool:
+        return list(pool.map(_deformable_job, args))
 
 
 def etibia_trials(
