@@ -45,7 +45,10 @@ them); og5 and og6 are held out and judged:
   band, lateral gastrocnemius, that a minimum-effort SO does not co-activate) lumped into the
   collateral complex. The iliotibial band, which spans the hip too, is left out: tightened
   with them it loaded the knee at heel strike and in swing (og3: 1.7 BW at heel strike
-  against 0.9 measured).
+  against 0.9 measured). Over the whole cycles of og3-og4 (6 frames a trial) 0.85 gave total /
+  medial / lateral RMSE 0.665 / 0.274 / 0.597 BW against 0.544 / 0.335 / 0.678 at 1, so the
+  calibration keeps the model's own (the table "curves every 5 % (deformable, og3-og4, lateral
+  slack F)" shows where each factor's force goes).
 The measured force never enters a prediction. Baseline: a straight line in the right foot's
 vertical GRF fitted by least squares to the measured force itself (all trials run). Quick:
 trial og5 only, markers down-sampled by 4, no calibration (factors 1).
@@ -258,6 +261,9 @@ def validate_so_etibia(ctx: CheckContext) -> CheckResult:
                 lat, lat_rows = choose_lateral_slack(
                     {float(f): [done[(float(f), n)] for n in CALIBRATION] for f in LATERAL_SLACK_FACTORS})
                 tables["lateral slack calibration (og3-og4 only, deformable)"] = lat_rows
+                for f in LATERAL_SLACK_FACTORS:
+                    tables[f"curves every 5 % (deformable, og3-og4, lateral slack {float(f):g})"] = \
+                        _curve_rows([done[(float(f), n)] for n in CALIBRATION], "deformable")
             else:
                 lat = lat_fixed
             rest = [(lat, n) for n in names if (lat, n) not in done]
