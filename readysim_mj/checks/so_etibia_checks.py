@@ -24,7 +24,7 @@ heel strike to right heel strike from the plates, 20 N threshold), time-normalis
 - ``deformable_untensioned`` (reported, option ``untensioned``, on by default): the deformable
   SO on the model's own lateral soft tissues (slack factor 1), the "before" of the effect;
 - ``rigid_no_ligaments`` (reported): the rigid reaction with the ligaments left out of its
-  balance. The rigid reaction's lateral load is the ligaments': the markers put the knee 3-4 deg
+  balance. The rigid reaction's lateral load is the ligaments': the markers put the knee 4-5 deg
   further in adduction than the implant seats under load (og3 stance: knee_add +0.05-0.07 rad
   against -0.02 rad settled), which strains the LCL and popliteofibular ligament to 230-430 N together;
   with them out the lateral compartment carries almost nothing, as in the deformable knee.
