@@ -99,8 +99,8 @@ SO_COST = {"cost": "stress", "exponent": 2.0}  # the SO's cost, both modes: sum 
 FREE_KNEE: tuple[str, ...] = ("knee_add_r",)
 # DM.osim's lateral collateral complex: the lateral collateral ligament (LCL1-10) and the
 # popliteofibular ligament (PFL1-10), bundles from the femur to the fibula that cross the knee
-# alone (the iliotibial band, ITB_r, spans the hip too: tightened, it loads the knee with hip
-# flexion, at heel strike and in swing; measured on og3)
+# alone (the iliotibial band, ITB_r, spans the hip too; tightened with them it loaded the knee
+# at heel strike and in swing, measured on og3)
 LATERAL_TISSUES = r"^(LCL\d+|PFL\d+)$"
 # their slack-length factors tried (deformable mode, on og3-og4 only): < 1 tightens them
 LATERAL_SLACK_FACTORS = (1.0, 0.85)
