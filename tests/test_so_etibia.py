@@ -306,6 +306,11 @@ def test_so_etibia_options_are_checked_before_any_work(options: dict, match: str
 
     with pytest.raises(ReadySimError, match=match):
         run_check("validate", "so-etibia", CheckContext(None, {"model": "DM", **options}))
+
+
+def test_so_etibia_calibration_needs_the_calibration_trials() -> None:
+    from readysim_mj.checks.registry import CheckContext, run_check
+
     with pytest.raises(ReadySimError, match="calibration trials"):
         run_check("validate", "so-etibia", CheckContext(None, {"lateral_slack": "calibrate"}, quick=True))
 

@@ -642,8 +642,12 @@ def _deformable_job(job: tuple) -> EtibiaTrial:
     """One (lateral slack factor, trial) of :func:`deformable_trials`, the setup rebuilt from
     the files (a worker process)."""
     data_dir, cache_dir, package, factor, name, kw, knee_strength, settings = job
-    su = setup(data_dir, cache_dir=cache_dir, package=package)
-    sv = with_lateral_slack(su, factor, cache_dir)
+    sv = with_lateral_slack(setup(data_dir, cache_dir=cache_dir, package=package), factor, cache_dir)
+    return _deformable_trial(sv, name, kw, knee_strength, settings)
+
+
+def _deformable_trial(sv: Setup, name: str, kw: Mapping[str, Any], knee_strength: float,
+                      settings: Any) -> EtibiaTrial:
     return predict(sv, trial_inputs(sv, name, "deformable", **kw), knee_strength=knee_strength,
                    so_settings=settings)
 
@@ -664,15 +668,9 @@ def deformable_trials(su: Setup, jobs: Sequence[tuple[float, str]], *, data_dir:
 
     settings = so_settings or SOSettings(**SO_COST)
     kw = {"quick": quick, "step": step, "frames": frames}
-    for f in sorted({float(f) for f, _ in jobs}):
-        with_lateral_slack(su, f, cache_dir)
+    variants = {f: with_lateral_slack(su, f, cache_dir) for f in sorted({float(f) for f, _ in jobs})}
     if workers <= 1 or len(jobs) <= 1:
-        out = []
-        for f, n in jobs:
-            sv = with_lateral_slack(su, float(f), cache_dir)
-            out.append(predict(sv, trial_inputs(sv, n, "deformable", **kw), knee_strength=knee_strength,
-                               so_settings=settings))
-        return out
+        return [_deformable_trial(variants[float(f)], n, kw, knee_strength, settings) for f, n in jobs]
     if su.package.path is None:
         raise ReadySimError("deformable_trials with workers > 1 needs a package loaded from a folder")
     serial = dataclasses.replace(settings, executor="serial", workers=None)
